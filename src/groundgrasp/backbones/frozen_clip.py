@@ -1,0 +1,251 @@
+"""Build a CLIP of a known architecture and load its weights from a tag or a local file.
+
+Weights are never silently replaced: a missing or unreadable file is an error that says what
+was looked for and how to get it; random weights happen only when asked for (`weights=None`)
+and then with a loud warning.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import warnings
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import open_clip
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .specs import BackboneSpec, get_backbone_spec
+
+log = logging.getLogger(__name__)
+
+OPENAI_CACHE = Path(os.environ.get("GROUNDGRASP_CLIP_CACHE", "~/.cache/clip")).expanduser()
+_OPENAI_EXTRA_KEYS = ("input_resolution", "context_length", "vocab_size")
+HOW_TO_GET_WEIGHTS = (
+    "Get the OpenAI CLIP weights on a machine with internet access, e.g. "
+    "`python -c \"import clip; clip.load('RN50')\"` (files land in ~/.cache/clip/RN50.pt, RN101.pt, "
+    "ViT-B-16.pt) or `open_clip.create_model('RN50-quickgelu', pretrained='openai')`, copy the file "
+    "here and pass backbone.weights=/path/to/RN50.pt (TorchScript .pt, a state dict, or an "
+    "open_clip .safetensors). backbone.weights=null trains on random weights (tests only)."
+)
+
+
+class WeightsError(RuntimeError):
+    """Backbone weights that cannot be found, read, or that belong to another architecture."""
+
+
+@dataclass(frozen=True)
+class BackboneIdentity:
+    """What a checkpoint records about the frozen backbone it was trained on."""
+
+    arch: str
+    image_size: int
+    context_length: int
+    weights: str | None  # "openai", an absolute file path, or None (random init)
+    sha256: str | None  # of the local weight file, when there is one
+    batchnorm: str = "frozen"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> BackboneIdentity:
+        fields = {k: d.get(k) for k in cls.__dataclass_fields__}
+        if fields.get("batchnorm") is None:
+            fields["batchnorm"] = "frozen"
+        return cls(**fields)
+
+
+def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def build_clip(spec: BackboneSpec, image_size: int) -> nn.Module:
+    """A randomly initialised open_clip CLIP of `spec`'s architecture.
+
+    ResNets are built at their native size (the attention pool's 7x7 position embedding is
+    resized to the feature grid at run time, as the release does); ViTs are built at
+    `image_size`, their position embedding resized once when weights are loaded.
+    """
+    cfg = spec.open_clip_config()
+    vision = dict(cfg["vision_cfg"])
+    if spec.kind == "vit":
+        patch = vision["patch_size"]
+        if image_size % patch:
+            raise ValueError(
+                f"backbone.image_size={image_size} cannot be tiled by {spec.name}'s {patch}px patches; "
+                f"use a multiple of {patch} (e.g. {round(image_size / patch) * patch})"
+            )
+        vision["image_size"] = image_size
+    elif image_size % 32:
+        raise ValueError(
+            f"backbone.image_size={image_size} is not a multiple of 32, which {spec.name}'s "
+            f"stride-32 ResNet needs (e.g. {round(image_size / 32) * 32})"
+        )
+    model = open_clip.model.CLIP(
+        cfg["embed_dim"], vision_cfg=vision, text_cfg=cfg["text_cfg"], quick_gelu=cfg.get("quick_gelu", True)
+    )
+    return model
+
+
+def resize_vit_position_embedding(pos: torch.Tensor, grid: int) -> torch.Tensor:
+    """(1 + g*g, C) -> (1 + grid*grid, C), bicubic on the grid, class row kept (the release's way)."""
+    old = int(round((pos.shape[0] - 1) ** 0.5))
+    if old == grid:
+        return pos
+    cls_row, grid_rows = pos[:1], pos[1:]
+    grid_rows = grid_rows.reshape(1, old, old, -1).permute(0, 3, 1, 2).float()
+    grid_rows = F.interpolate(grid_rows, size=(grid, grid), mode="bicubic", align_corners=False)
+    grid_rows = grid_rows.permute(0, 2, 3, 1).reshape(grid * grid, -1).to(pos.dtype)
+    return torch.cat([cls_row, grid_rows], dim=0)
+
+
+def _looks_like_pickle_or_zip(path: Path) -> bool:
+    with open(path, "rb") as f:
+        head = f.read(4)
+    return head[:2] == b"PK" or head[:1] == b"\x80"
+
+
+def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """Read CLIP weights from an OpenAI TorchScript archive, a state dict, or a .safetensors file.
+
+    Plain state dicts are read with `weights_only=True` (no arbitrary unpickling).
+    """
+    if not path.is_file():
+        raise WeightsError(f"backbone weight file {str(path)!r} does not exist. {HOW_TO_GET_WEIGHTS}")
+    if path.suffix == ".safetensors":
+        if _looks_like_pickle_or_zip(path):
+            raise WeightsError(
+                f"{path} is named .safetensors but holds a pickle/zip archive; groundgrasp reads "
+                "safetensors files with safetensors only. Rename it to .pt if it is a torch state dict."
+            )
+        from safetensors.torch import load_file
+
+        try:
+            return dict(load_file(str(path)))
+        except Exception as e:  # safetensors raises its own error types
+            raise WeightsError(f"cannot read safetensors file {path} (truncated or corrupt?): {e}") from e
+
+    is_zip = zipfile.is_zipfile(path)
+    if is_zip:
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+        if any(n.endswith("constants.pkl") or "/code/" in n for n in names):
+            # An OpenAI TorchScript archive (what `clip.load` caches in ~/.cache/clip).
+            try:
+                return dict(torch.jit.load(str(path), map_location="cpu").state_dict())
+            except Exception as e:
+                raise WeightsError(f"cannot read TorchScript archive {path} (truncated or corrupt?): {e}") from e
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise WeightsError(
+            f"cannot read backbone weights {path}: it is not a TorchScript archive, a torch state dict "
+            f"or a safetensors file, or it is truncated ({type(e).__name__}: {str(e)[:200]})"
+        ) from e
+    if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise WeightsError(f"{path} does not hold a state dict of tensors (got {type(obj).__name__})")
+    if obj and next(iter(obj)).startswith("module."):
+        obj = {k.removeprefix("module."): v for k, v in obj.items()}
+    return obj
+
+
+def _guess_architecture(sd: dict[str, torch.Tensor]) -> str:
+    if "visual.proj" in sd and "visual.conv1.weight" in sd:
+        w = sd["visual.conv1.weight"]
+        return f"a ViT (width {w.shape[0]}, patch {w.shape[-1]})"
+    if "visual.layer1.0.conv1.weight" in sd:
+        blocks = [len({k.split(".")[2] for k in sd if k.startswith(f"visual.layer{i}.")}) for i in (1, 2, 3, 4)]
+        named = {(3, 4, 6, 3): "RN50", (3, 4, 23, 3): "RN101"}
+        return f"a ResNet with blocks {tuple(blocks)}" + (f" ({named[tuple(blocks)]})" if tuple(blocks) in named else "")
+    return "no recognisable CLIP architecture"
+
+
+def load_weights_into(model: nn.Module, spec: BackboneSpec, sd: dict[str, torch.Tensor], source: str) -> None:
+    sd = {k: v for k, v in sd.items() if k not in _OPENAI_EXTRA_KEYS}
+    if spec.kind == "vit" and "visual.positional_embedding" in sd:
+        grid = model.visual.grid_size[0]
+        sd["visual.positional_embedding"] = resize_vit_position_embedding(sd["visual.positional_embedding"], grid)
+    own = model.state_dict()
+    missing = sorted(set(own) - set(sd))
+    unexpected = sorted(set(sd) - set(own))
+    wrong_shape = sorted(k for k in set(own) & set(sd) if own[k].shape != sd[k].shape)
+    if missing or unexpected or wrong_shape:
+        details = []
+        if wrong_shape:
+            k = wrong_shape[0]
+            details.append(f"{len(wrong_shape)} tensors of other shapes (e.g. {k}: file {tuple(sd[k].shape)} vs {tuple(own[k].shape)})")
+        if missing:
+            details.append(f"{len(missing)} missing (e.g. {missing[:3]})")
+        if unexpected:
+            details.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:3]})")
+        raise WeightsError(
+            f"backbone weights {source} do not fit backbone={spec.name}: {'; '.join(details)}. "
+            f"The file looks like {_guess_architecture(sd)}."
+        )
+    model.load_state_dict(sd, strict=True)
+
+
+def _resolve_openai(spec: BackboneSpec) -> tuple[dict[str, torch.Tensor], str]:
+    tried = []
+    if spec.openai_filename:
+        cached = OPENAI_CACHE / spec.openai_filename
+        tried.append(str(cached))
+        if cached.is_file():
+            return read_state_dict(cached), str(cached)
+    if spec.open_clip_name and spec.pretrained_tag:
+        try:
+            from open_clip.pretrained import download_pretrained, get_pretrained_cfg
+
+            cfg = get_pretrained_cfg(spec.open_clip_name, spec.pretrained_tag)
+            tried.append(f"open_clip download of {spec.open_clip_name}/{spec.pretrained_tag}")
+            path = download_pretrained(cfg)
+            if path:
+                return read_state_dict(Path(path)), path
+        except Exception as e:  # offline: a network error of some kind
+            tried[-1] += f" ({type(e).__name__}: {str(e)[:120]})"
+    raise WeightsError(
+        f"no OpenAI weights for backbone={spec.name}: tried {tried or ['nothing: this architecture has no official weights']}. "
+        + HOW_TO_GET_WEIGHTS
+    )
+
+
+def load_clip(name: str, weights: str | None, image_size: int, context_length: int) -> tuple[nn.Module, BackboneIdentity]:
+    """Build the CLIP for backbone `name` and load `weights` ("openai", a file path, or None)."""
+    spec = get_backbone_spec(name)
+    model = build_clip(spec, image_size)
+    text_ctx = model.positional_embedding.shape[0]
+    if not 1 < context_length <= text_ctx:
+        raise ValueError(f"backbone.context_length={context_length} must be in 2..{text_ctx}")
+    sha = None
+    if weights is None:
+        msg = (
+            f"backbone={spec.name} has RANDOM weights (backbone.weights=null). Fine for tests and the "
+            "synthetic quickstart, meaningless for real data. " + HOW_TO_GET_WEIGHTS
+        )
+        warnings.warn(msg, stacklevel=2)
+        log.warning(msg)
+        source = None
+    elif weights == "openai":
+        sd, where = _resolve_openai(spec)
+        load_weights_into(model, spec, sd, where)
+        source = "openai"
+    else:
+        path = Path(weights).expanduser().resolve()
+        sd = read_state_dict(path)
+        load_weights_into(model, spec, sd, str(path))
+        source, sha = str(path), sha256_of(path)
+    identity = BackboneIdentity(spec.name, image_size, context_length, source, sha)
+    return model, identity

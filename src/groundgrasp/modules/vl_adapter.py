@@ -1,0 +1,381 @@
+"""The bi-directional vision-language adapter and the frozen CLIP run stage by stage around it.
+
+Follows the official release (hjy-u/ETOG, hjy-u/ETRG-RGS): three fusion points (after text
+blocks 4, 8, 12 paired with ResNet layer2/3/4 or ViT blocks 4/8/12), a 64-wide self-attention
+adapter over the concatenated [depth; visual; text] tokens, write-back into the frozen towers,
+and "forward layers" that add the last adapter output to the final visual map and text tokens.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..backbones.frozen_clip import BackboneIdentity, load_clip
+from ..backbones.specs import BackboneSpec, get_backbone_spec
+
+
+@dataclass
+class BackboneOutput:
+    """What the adapted backbone hands to a decoder."""
+
+    levels: list[torch.Tensor]  # three visual maps (B, C_i, H_i, W_i), finest first
+    words: torch.Tensor  # (B, L, D_text) word features after the final LayerNorm
+    pad_mask: torch.Tensor  # (B, L) bool, True where the token is padding
+    sentence: torch.Tensor  # (B, D_embed) end-of-text feature after the text projection
+
+
+@dataclass(frozen=True)
+class LevelShape:
+    channels: int
+    stride: int
+
+
+@dataclass(frozen=True)
+class BackboneShapes:
+    """The shape contract decoders size themselves from (detectron2's `output_shape`)."""
+
+    levels: tuple[LevelShape, ...]
+    word_dim: int
+    sentence_dim: int
+    adapter_dim: int
+    adapter_grid_stride: int  # stride of the grid every adapter stage works on (16)
+
+
+class VLAdapterBlock(nn.Module):
+    """Self-attention over [depth; visual; text] tokens, LayerNorm after attention, then FFN.
+
+    As released: no padding mask inside the adapter, no norm after the FFN.
+    """
+
+    def __init__(self, dim: int = 64, heads: int = 4, ffn_dim: int = 128, dropout: float = 0.1):
+        super().__init__()
+        self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, dim))
+        self.drop_attn = nn.Dropout(dropout)
+        self.drop_ffn = nn.Dropout(dropout)
+
+    def forward(self, streams: list[torch.Tensor]) -> list[torch.Tensor]:
+        lengths = [s.shape[1] for s in streams]
+        x = torch.cat(streams, dim=1)
+        x = self.norm(x + self.drop_attn(self.attn(x, x, x, need_weights=False)[0]))
+        x = x + self.drop_ffn(self.ffn(x))
+        return list(torch.split(x, lengths, dim=1))
+
+
+def _scale_conv(c_in: int, c_out: int, factor_log2: int) -> nn.Module:
+    """A conv that moves a map by 2**factor_log2 in stride: >0 down (strided conv), <0 up (transposed)."""
+    if factor_log2 > 0:
+        k = 2**factor_log2
+        return nn.Conv2d(c_in, c_out, k, stride=k, bias=False)
+    if factor_log2 < 0:
+        k = 2 ** (-factor_log2)
+        return nn.ConvTranspose2d(c_in, c_out, k, stride=k, bias=False)
+    return nn.Conv2d(c_in, c_out, 1, bias=False)
+
+
+class VLAdapter(nn.Module):
+    """All trainable pieces that sit between the frozen towers (the paper's bridge)."""
+
+    def __init__(
+        self,
+        kind: str,
+        visual_dims: list[int],
+        visual_strides: list[int],
+        text_dim: int,
+        embed_dim: int,
+        final_visual_stride: int,
+        dim: int = 64,
+        heads: int = 4,
+        ffn_dim: int = 128,
+        dropout: float = 0.1,
+        grid_stride: int = 16,
+        use_depth: bool = False,
+    ):
+        super().__init__()
+        self.kind = kind
+        self.dim = dim
+        self.use_depth = use_depth
+        n = len(visual_dims)
+        self.blocks = nn.ModuleList(VLAdapterBlock(dim, heads, ffn_dim, dropout) for _ in range(n))
+        self.text_down = nn.ModuleList(nn.Linear(text_dim, dim) for _ in range(n))
+        self.text_up = nn.ModuleList(nn.Linear(dim, text_dim) for _ in range(n))
+        self.visual_norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(n))
+        self.text_norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(n))
+        # The release normalises depth tokens entering the first two adapters only.
+        self.depth_norm = nn.ModuleList(nn.LayerNorm(dim) for _ in range(n - 1)) if use_depth else None
+        if kind == "resnet":
+            # log2 of how far each stage's map must shrink to reach the adapter grid (<0: grow)
+            shifts = [int(math.log2(grid_stride / s)) for s in visual_strides]
+            self.visual_down = nn.ModuleList(_scale_conv(c, dim, sh) for c, sh in zip(visual_dims, shifts))
+            self.visual_up = nn.ModuleList(_scale_conv(dim, c, -sh) for c, sh in zip(visual_dims, shifts))
+            self.forward_visual = _scale_conv(dim, embed_dim, int(math.log2(final_visual_stride / grid_stride)))
+        else:
+            self.visual_down = nn.ModuleList(nn.Linear(c, dim) for c in visual_dims)
+            self.visual_up = nn.ModuleList(nn.Linear(dim, c) for c in visual_dims)
+            self.forward_visual = nn.Linear(dim, embed_dim)
+        self.forward_text = nn.Linear(dim, text_dim)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # The release's init; nn.MultiheadAttention's packed in-projection keeps its own
+        # (xavier) init there too, since it is not an nn.Linear.
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, 0, 0.02)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.LayerNorm):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def fuse(self, stage: int, vis: torch.Tensor, txt: torch.Tensor, depth: torch.Tensor | None, prev):
+        """One fusion point. Returns the updated CLIP features and the adapter's own outputs."""
+        if self.kind == "resnet":
+            v = self.visual_down[stage](vis)
+            b, c, h, w = v.shape
+            v = v.flatten(2).transpose(1, 2)
+        else:
+            v = self.visual_down[stage](vis)
+            h = w = None
+        t = self.text_down[stage](txt)
+        if prev is None:
+            v, t = self.visual_norm[stage](v), self.text_norm[stage](t)
+            d = self.depth_norm[0](depth) if depth is not None else None
+        else:
+            pv, pt, pd = prev
+            v, t = self.visual_norm[stage](v + pv), self.text_norm[stage](t + pt)
+            d = None
+            if pd is not None:
+                d = self.depth_norm[stage](pd) if stage < len(self.blocks) - 1 else pd
+        streams = ([d] if d is not None else []) + [v, t]
+        out = self.blocks[stage](streams)
+        d, v, t = (out[0], out[1], out[2]) if d is not None else (None, out[0], out[1])
+        if self.kind == "resnet":
+            v_map = v.transpose(1, 2).reshape(b, c, h, w)
+            vis = vis + self.visual_up[stage](v_map)
+        else:
+            vis = vis + self.visual_up[stage](v)
+        txt = txt + self.text_up[stage](t)
+        return vis, txt, (v, t, d), (h, w)
+
+
+def causal_mask(length: int, device, dtype=torch.float32) -> torch.Tensor:
+    return torch.full((length, length), float("-inf"), device=device, dtype=dtype).triu_(1)
+
+
+def dense_attention_pool(pool: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """CLIP's attention pool run at every position (as CRIS does), then ReLU as the release does.
+
+    The input is made contiguous and the projections are plain linear layers, so that bf16
+    autocast does not turn them into batched matmuls (the release's bf16 slowdown).
+    """
+    b, c, h, w = x.shape
+    pos = pool.positional_embedding[1:]
+    old = int(round(pos.shape[0] ** 0.5))
+    if (old, old) != (h, w):
+        pos = pos.reshape(1, old, old, c).permute(0, 3, 1, 2)
+        pos = F.interpolate(pos, size=(h, w), mode="bicubic", align_corners=False)
+        pos = pos.flatten(2).transpose(1, 2)[0]
+    tokens = (x.flatten(2).transpose(1, 2) + pos.to(x.dtype)).contiguous()  # (B, HW, C)
+    heads = pool.num_heads
+    q = F.linear(tokens, pool.q_proj.weight, pool.q_proj.bias)
+    k = F.linear(tokens, pool.k_proj.weight, pool.k_proj.bias)
+    v = F.linear(tokens, pool.v_proj.weight, pool.v_proj.bias)
+    q, k, v = (z.view(b, h * w, heads, c // heads).transpose(1, 2) for z in (q, k, v))
+    out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, h * w, c)
+    out = F.linear(out, pool.c_proj.weight, pool.c_proj.bias)
+    return F.relu(out.transpose(1, 2).reshape(b, -1, h, w))
+
+
+class AdaptedBackbone(nn.Module):
+    """A frozen CLIP with the VL-adapter at its fusion points.
+
+    `clip` is frozen: no gradients, kept in eval mode whatever `.train()` is called with (unless
+    `batchnorm="train"`, the release's behaviour, where its BatchNorm layers follow the mode).
+    """
+
+    def __init__(
+        self,
+        name: str = "r50",
+        weights: str | None = None,
+        image_size: int = 416,
+        context_length: int = 17,
+        adapter_dim: int = 64,
+        adapter_heads: int = 4,
+        adapter_ffn_dim: int = 128,
+        adapter_dropout: float = 0.1,
+        text_fusion_layers: list[int] | None = None,
+        visual_fusion_layers: list[int] | None = None,
+        train_position_embeddings: bool | None = None,
+        batchnorm: str = "frozen",
+        use_depth: bool = False,
+    ):
+        super().__init__()
+        if batchnorm not in ("frozen", "train"):
+            raise ValueError(f"backbone.batchnorm must be 'frozen' or 'train', got {batchnorm!r}")
+        spec: BackboneSpec = get_backbone_spec(name)
+        self.spec = spec
+        self.context_length = context_length
+        self.image_size = image_size
+        self.batchnorm = batchnorm
+        clip, identity = load_clip(spec.name, weights, image_size, context_length)
+        self.identity = BackboneIdentity(**{**identity.to_dict(), "batchnorm": batchnorm})
+        clip.requires_grad_(False)
+        self.clip = clip
+        self.text_fusion_layers = tuple(text_fusion_layers or spec.text_fusion_layers)
+        self.visual_fusion_layers = tuple(visual_fusion_layers or spec.visual_fusion_layers)
+        n_text = len(clip.transformer.resblocks)
+        if len(self.text_fusion_layers) != 3 or max(self.text_fusion_layers) > n_text or sorted(self.text_fusion_layers) != list(self.text_fusion_layers):
+            raise ValueError(
+                f"backbone.text_fusion_layers={list(self.text_fusion_layers)} must be 3 increasing block "
+                f"indices in 1..{n_text} for {spec.name}"
+            )
+        if spec.kind == "vit":
+            n_vis = len(clip.visual.transformer.resblocks)
+            if len(self.visual_fusion_layers) != 3 or max(self.visual_fusion_layers) > n_vis:
+                raise ValueError(f"backbone.visual_fusion_layers must be 3 block indices in 1..{n_vis}")
+        self.shapes = self._compute_shapes(adapter_dim)
+        text_dim = clip.transformer.width
+        embed_dim = clip.text_projection.shape[1]
+        if spec.kind == "resnet":
+            vis_dims = [lvl.channels for lvl in self.shapes.levels[:2]] + [clip.visual.layer4[-1].conv3.out_channels]
+            vis_strides = [8, 16, 32]
+        else:
+            vis_dims = [clip.visual.transformer.width] * 3
+            vis_strides = [16, 16, 16]
+        self.adapter = VLAdapter(
+            spec.kind, vis_dims, vis_strides, text_dim, embed_dim, final_visual_stride=self.shapes.levels[-1].stride,
+            dim=adapter_dim, heads=adapter_heads, ffn_dim=adapter_ffn_dim, dropout=adapter_dropout,
+            grid_stride=16, use_depth=use_depth,
+        )
+        if train_position_embeddings is None:
+            train_position_embeddings = spec.trainable_position_embeddings
+        self.train_position_embeddings = train_position_embeddings
+        if train_position_embeddings:
+            # The release trains these two CLIP tensors for ViT; as trainable copies they live with
+            # the adapter (and its checkpoints) while the CLIP itself stays untouched.
+            self.adapter.text_position_embedding = nn.Parameter(clip.positional_embedding.detach().clone())
+            if spec.kind == "vit":
+                self.adapter.visual_position_embedding = nn.Parameter(clip.visual.positional_embedding.detach().clone())
+        self.train(True)
+
+    # -- contract -------------------------------------------------------------------------
+    def _compute_shapes(self, adapter_dim: int) -> BackboneShapes:
+        clip = self.clip
+        embed_dim = clip.text_projection.shape[1]
+        if self.spec.kind == "resnet":
+            layers = [clip.visual.layer2, clip.visual.layer3]
+            levels = tuple(LevelShape(blk[-1].conv3.out_channels, s) for blk, s in zip(layers, (8, 16))) + (LevelShape(embed_dim, 32),)
+        else:
+            width = clip.visual.transformer.width
+            levels = (LevelShape(width, 8), LevelShape(width, 16), LevelShape(embed_dim, 16))
+        return BackboneShapes(levels, clip.transformer.width, embed_dim, adapter_dim, 16)
+
+    def output_shapes(self) -> BackboneShapes:
+        return self.shapes
+
+    # -- frozen-ness -----------------------------------------------------------------------
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.clip.eval()
+        if mode and self.batchnorm == "train":
+            for m in self.clip.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.train()
+        return self
+
+    def persistent_backbone_buffers(self) -> list[str]:
+        """Backbone buffers a checkpoint must carry: BatchNorm statistics in the release's mode."""
+        if self.batchnorm != "train":
+            return []
+        return [n for n, _ in self.clip.named_buffers() if n.rsplit(".", 1)[-1] in ("running_mean", "running_var", "num_batches_tracked")]
+
+    # -- forward ---------------------------------------------------------------------------
+    def _text_embed(self, tokens: torch.Tensor) -> torch.Tensor:
+        pos = getattr(self.adapter, "text_position_embedding", None)
+        if pos is None:
+            pos = self.clip.positional_embedding
+        return self.clip.token_embedding(tokens) + pos[: tokens.shape[1]]
+
+    def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth_tokens: torch.Tensor | None = None) -> BackboneOutput:
+        if tokens.shape[1] > self.context_length:
+            raise ValueError(f"tokens have length {tokens.shape[1]} > backbone.context_length={self.context_length}")
+        if (depth_tokens is not None) != self.adapter.use_depth:
+            raise ValueError("depth tokens given to a backbone built without depth, or missing for one built with it")
+        clip = self.clip
+        blocks = clip.transformer.resblocks
+        txt = self._text_embed(tokens)
+        mask = causal_mask(tokens.shape[1], txt.device, txt.dtype)
+        if self.spec.kind == "resnet":
+            return self._forward_resnet(image, tokens, txt, mask, blocks, depth_tokens)
+        return self._forward_vit(image, tokens, txt, mask, blocks, depth_tokens)
+
+    def _run_text(self, txt, blocks, mask, start: int, stop: int):
+        for i in range(start, stop):
+            txt = blocks[i](txt, attn_mask=mask)
+        return txt
+
+    def _finish_text(self, txt, tokens, prev_text, blocks, mask, done: int):
+        txt = txt + self.adapter.forward_text(prev_text)
+        txt = self._run_text(txt, blocks, mask, done, len(blocks))
+        words = self.clip.ln_final(txt)
+        sentence = words[torch.arange(words.shape[0], device=words.device), tokens.argmax(dim=-1)] @ self.clip.text_projection
+        return words, sentence
+
+    def _forward_resnet(self, image, tokens, txt, mask, blocks, depth):
+        visual = self.clip.visual
+        vis = visual.layer1(visual.stem(image))
+        stages = [visual.layer2, visual.layer3, visual.layer4]
+        levels, prev, done = [], None, 0
+        for stage, stop in enumerate(self.text_fusion_layers):
+            txt = self._run_text(txt, blocks, mask, done, stop)
+            done = stop
+            vis = stages[stage](vis)
+            vis, txt, prev, grid = self.adapter.fuse(stage, vis, txt, depth, prev)
+            if stage < 2:
+                levels.append(vis)
+        pooled = dense_attention_pool(visual.attnpool, vis)
+        last_v = prev[0].transpose(1, 2).reshape(prev[0].shape[0], -1, *grid)
+        levels.append(pooled + self.adapter.forward_visual(last_v))
+        words, sentence = self._finish_text(txt, tokens, prev[1], blocks, mask, done)
+        return BackboneOutput(levels, words, tokens == 0, sentence)
+
+    def _forward_vit(self, image, tokens, txt, mask, blocks, depth):
+        visual = self.clip.visual
+        x = visual.conv1(image)
+        b, c, gh, gw = x.shape
+        x = x.flatten(2).transpose(1, 2)
+        cls = visual.class_embedding.to(x.dtype).expand(b, 1, -1)
+        pos = getattr(self.adapter, "visual_position_embedding", None)
+        if pos is None:
+            pos = visual.positional_embedding
+        x = visual.ln_pre(torch.cat([cls, x], dim=1) + pos.to(x.dtype))
+        vblocks = visual.transformer.resblocks
+        levels, prev, done_t, done_v = [], None, 0, 0
+        for stage, (stop_t, stop_v) in enumerate(zip(self.text_fusion_layers, self.visual_fusion_layers)):
+            txt = self._run_text(txt, blocks, mask, done_t, stop_t)
+            for i in range(done_v, stop_v):
+                x = vblocks[i](x)
+            done_t, done_v = stop_t, stop_v
+            x, txt, prev, _ = self.adapter.fuse(stage, x, txt, depth, prev)
+            if stage < 2:
+                level = x[:, 1:].transpose(1, 2).reshape(b, c, gh, gw)
+                if stage == 0:  # the release brings the first level to stride 8
+                    level = F.interpolate(level, scale_factor=2, mode="bilinear")
+                levels.append(level)
+        for i in range(done_v, len(vblocks)):
+            x = vblocks[i](x)
+        x = visual.ln_post(x) @ visual.proj
+        fwd = self.adapter.forward_visual(prev[0])
+        final = (x + fwd)[:, 1:].transpose(1, 2).reshape(b, -1, gh, gw)
+        levels.append(final)
+        words, sentence = self._finish_text(txt, tokens, prev[1], blocks, mask, done_t)
+        return BackboneOutput(levels, words, tokens == 0, sentence)
