@@ -1,0 +1,65 @@
+"""What every groundgrasp model shares: a frozen adapted CLIP, trainable parts, their bookkeeping."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..modules.vl_adapter import AdaptedBackbone
+
+BACKBONE_PREFIX = "backbone.clip."
+
+
+class GroundingModel(nn.Module):
+    """Base class: `self.backbone` is an AdaptedBackbone; everything else is trainable.
+
+    Subclasses build their decoder/head from `self.backbone.output_shapes()` and record the plain
+    arguments they were built with in `self.config` (so a checkpoint or an artifact rebuilds them).
+    """
+
+    task: str = "backbone"
+    # top-level module names counted as "decoder" and "depth" in parameter_summary()
+    decoder_modules: tuple[str, ...] = ()
+    depth_modules: tuple[str, ...] = ("depth_encoder",)
+
+    def __init__(self, backbone: dict[str, Any]):
+        super().__init__()
+        self.config: dict[str, Any] = {"task": self.task, "backbone": dict(backbone)}
+        self.backbone = AdaptedBackbone(**backbone)
+
+    @property
+    def identity(self):
+        return self.backbone.identity
+
+    def _count(self, module: nn.Module | None, trainable: bool | None = None) -> int:
+        if module is None:
+            return 0
+        return sum(p.numel() for p in module.parameters() if trainable is None or p.requires_grad == trainable)
+
+    def parameter_summary(self) -> dict[str, int]:
+        """Parameter counts: adapter, decoder, depth, backbone (frozen CLIP), trainable, total."""
+        summary = {
+            "adapter": self._count(self.backbone.adapter),
+            "decoder": sum(self._count(getattr(self, n, None)) for n in self.decoder_modules),
+            "depth": sum(self._count(getattr(self, n, None)) for n in self.depth_modules),
+            "backbone": self._count(self.backbone.clip),
+        }
+        summary["trainable"] = sum(p.numel() for p in self.parameters() if p.requires_grad)
+        summary["total"] = sum(p.numel() for p in self.parameters())
+        return summary
+
+    def format_parameter_summary(self) -> str:
+        s = self.parameter_summary()
+        pct = 100 * s["trainable"] / max(s["total"], 1)
+        rows = [f"  {k:<10} {v:>13,}" for k, v in s.items()]
+        return f"{type(self).__name__} on {self.identity.arch} ({pct:.2f}% trainable)\n" + "\n".join(rows)
+
+    # -- the trainable state: everything but the frozen CLIP (plus BN statistics it must carry)
+    def trainable_state_dict(self) -> dict[str, torch.Tensor]:
+        keep = {BACKBONE_PREFIX + n for n in self.backbone.persistent_backbone_buffers()}
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(BACKBONE_PREFIX) or k in keep}
+
+    def forward(self, image, tokens, depth=None):  # the bare backbone, for task="backbone"
+        return self.backbone(image, tokens)

@@ -1,0 +1,59 @@
+"""ETOG: referring expression segmentation on the adapted CLIP."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from ..modules.decoder import DynamicKernelProjector, PixelSentenceFusion, PixelWordsDecoder, dice_loss
+from .base import GroundingModel
+
+
+@dataclass
+class SegmentationOutput:
+    logits: torch.Tensor  # (B, 1, H, W) mask logits at the input size
+    fc: torch.Tensor  # (B, 512, h, w) f_c, the pixel-words decoder output (for attention maps)
+
+
+class ETOG(GroundingModel):
+    task = "res"
+    decoder_modules = ("fusion", "decoder", "projector")
+
+    def __init__(
+        self,
+        backbone: dict[str, Any],
+        dim: int = 512,
+        decoder_layers: int = 3,
+        decoder_heads: int = 8,
+        decoder_ffn_dim: int = 512,
+        decoder_dropout: float = 0.1,
+        loss: str = "bce_dice",
+    ):
+        super().__init__(backbone)
+        if loss not in ("bce_dice", "bce"):
+            raise ValueError(f"model.loss must be 'bce_dice' (the release) or 'bce' (the paper), got {loss!r}")
+        self.config.update(dim=dim, decoder_layers=decoder_layers, decoder_heads=decoder_heads,
+                           decoder_ffn_dim=decoder_ffn_dim, decoder_dropout=decoder_dropout, loss=loss)
+        self.loss_kind = loss
+        shapes = self.backbone.output_shapes()
+        self.fusion = PixelSentenceFusion(shapes, dim)
+        self.decoder = PixelWordsDecoder(shapes.word_dim, dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout)
+        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_biases=1)
+
+    def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth=None) -> SegmentationOutput:
+        feats = self.backbone(image, tokens)
+        fused = self.fusion(feats.levels, feats.sentence)
+        fc = self.decoder(fused, feats.words, feats.pad_mask)
+        logits = self.projector(fc, feats.sentence)
+        logits = F.interpolate(logits, size=image.shape[-2:], mode="bilinear", align_corners=True)
+        return SegmentationOutput(logits, fc)
+
+    def loss(self, out: SegmentationOutput, mask: torch.Tensor) -> torch.Tensor:
+        logits = out.logits.float()
+        loss = F.binary_cross_entropy_with_logits(logits, mask)
+        if self.loss_kind == "bce_dice":
+            loss = loss + dice_loss(logits, mask)
+        return loss

@@ -1,0 +1,164 @@
+"""The multimodal decoder shared by ETOG and ETRG: pixel-sentence fusion, pixel-words fusion,
+and the dynamic-kernel projector. Sizes come from the backbone's shape contract, so one code
+path serves ResNet and ViT backbones."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .vl_adapter import BackboneShapes
+
+
+def conv_bn_relu(c_in: int, c_out: int, kernel: int = 1, padding: int = 0) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, kernel, padding=padding, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(True))
+
+
+def _to_grid(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bring a map to `size`: bilinear up, average-pool down (the release's FPN resampling)."""
+    h, w = x.shape[-2:]
+    if (h, w) == tuple(size):
+        return x
+    if h > size[0]:
+        return F.avg_pool2d(x, h // size[0], h // size[0])
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class PixelSentenceFusion(nn.Module):
+    """FPN over the three visual levels, each level gated by a projection of the sentence feature."""
+
+    def __init__(self, shapes: BackboneShapes, dim: int = 512):
+        super().__init__()
+        c2, c3, c4 = (lvl.channels for lvl in shapes.levels)
+        self.lateral = nn.ModuleList([conv_bn_relu(c4, dim), conv_bn_relu(c3, dim), conv_bn_relu(c2, dim)])
+        self.sentence_proj = nn.ModuleList(nn.Linear(shapes.sentence_dim, dim) for _ in range(3))
+        self.smooth = nn.ModuleList(conv_bn_relu(dim, dim, 3, 1) for _ in range(3))
+        self.merge = conv_bn_relu(3 * dim, dim, 3, 1)
+
+    def forward(self, levels: list[torch.Tensor], sentence: torch.Tensor) -> torch.Tensor:
+        x2, x3, x4 = levels
+        gates = [proj(sentence)[:, :, None, None] for proj in self.sentence_proj]
+        p4 = self.lateral[0](x4) * gates[0]
+        p3 = (self.lateral[1](x3) + _to_grid(p4, x3.shape[-2:])) * gates[1]
+        p2 = (self.lateral[2](x2) + _to_grid(p3, x2.shape[-2:])) * gates[2]
+        grid = p3.shape[-2:]
+        f4 = _to_grid(self.smooth[0](p4), grid)
+        f3 = self.smooth[1](p3)
+        f2 = _to_grid(self.smooth[2](p2), grid)
+        return self.merge(torch.cat([f4, f3, f2], dim=1))
+
+
+def sine_positions_1d(dim: int, length: int) -> torch.Tensor:
+    """(length, dim) fixed sine/cosine encodings."""
+    pe = torch.zeros(length, dim)
+    pos = torch.arange(length, dtype=torch.float32)[:, None]
+    div = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * -(math.log(10000.0) / dim))
+    pe[:, 0::2] = torch.sin(pos * div)
+    pe[:, 1::2] = torch.cos(pos * div)
+    return pe
+
+
+def sine_positions_2d(dim: int, height: int, width: int) -> torch.Tensor:
+    """(height*width, dim): the first half of the channels encodes x, the second half y."""
+    if dim % 4:
+        raise ValueError(f"2-D sine positions need a width divisible by 4, got {dim}")
+    half = dim // 2
+    div = torch.exp(torch.arange(0, half, 2, dtype=torch.float32) * -(math.log(10000.0) / half))
+    pe = torch.zeros(dim, height, width)
+    xs = torch.arange(width, dtype=torch.float32)[:, None] * div  # (W, half/2)
+    ys = torch.arange(height, dtype=torch.float32)[:, None] * div
+    pe[0:half:2] = torch.sin(xs).T[:, None, :].expand(-1, height, -1)
+    pe[1:half:2] = torch.cos(xs).T[:, None, :].expand(-1, height, -1)
+    pe[half::2] = torch.sin(ys).T[:, :, None].expand(-1, -1, width)
+    pe[half + 1 :: 2] = torch.cos(ys).T[:, :, None].expand(-1, -1, width)
+    return pe.flatten(1).T
+
+
+class PixelWordsLayer(nn.Module):
+    """Post-norm decoder layer: self-attention, cross-attention to words, FFN; each + residual + LN."""
+
+    def __init__(self, dim: int, heads: int, ffn_dim: int, dropout: float, word_dim: int):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, kdim=word_dim, vdim=word_dim, batch_first=True)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(True), nn.Dropout(dropout), nn.Linear(ffn_dim, dim))
+        self.self_attn_norm = nn.LayerNorm(dim)
+        self.cross_attn_norm = nn.LayerNorm(dim)
+        self.ffn_norm = nn.LayerNorm(dim)
+        self.drop1, self.drop2, self.drop3 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
+
+    def forward(self, vis, words, vis_pos, word_pos, pad_mask):
+        q = vis + vis_pos
+        vis = self.self_attn_norm(vis + self.drop1(self.self_attn(q, q, vis, need_weights=False)[0]))
+        attn = self.cross_attn(vis + vis_pos, words + word_pos, words, key_padding_mask=pad_mask, need_weights=False)[0]
+        vis = self.cross_attn_norm(vis + self.drop2(attn))
+        return self.ffn_norm(vis + self.drop3(self.ffn(vis)))
+
+
+class PixelWordsDecoder(nn.Module):
+    """Transformer decoder from pixels to words; its output is f_c."""
+
+    def __init__(self, word_dim: int, dim: int = 512, layers: int = 3, heads: int = 8, ffn_dim: int = 512, dropout: float = 0.1):
+        super().__init__()
+        self.layers = nn.ModuleList(PixelWordsLayer(dim, heads, ffn_dim, dropout, word_dim) for _ in range(layers))
+        self.norm = nn.LayerNorm(dim)
+        self._pos_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _positions(self, c, h, w, d, length, device, dtype):
+        key = (c, h, w, d, length, device, dtype)
+        if key not in self._pos_cache:
+            self._pos_cache[key] = (
+                sine_positions_2d(c, h, w).to(device, dtype),
+                sine_positions_1d(d, length).to(device, dtype),
+            )
+        return self._pos_cache[key]
+
+    def forward(self, vis: torch.Tensor, words: torch.Tensor, pad_mask: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = vis.shape
+        vis_pos, word_pos = self._positions(c, h, w, words.shape[-1], words.shape[1], vis.device, vis.dtype)
+        x = vis.flatten(2).transpose(1, 2)
+        for layer in self.layers:
+            x = layer(x, words, vis_pos, word_pos.to(words.dtype), pad_mask)
+        return self.norm(x).transpose(1, 2).reshape(b, c, h, w)
+
+
+class DynamicKernelProjector(nn.Module):
+    """Visual path to H/4 and a per-sample 3x3 kernel (plus `num_biases` biases) from the sentence.
+
+    With several biases (ETRG-A) the one kernel is shared and each bias gives one output map.
+    """
+
+    def __init__(self, sentence_dim: int, dim: int = 512, kernel: int = 3, num_biases: int = 1):
+        super().__init__()
+        out = dim // 2
+        self.kernel = kernel
+        self.num_biases = num_biases
+        self.vis = nn.Sequential(
+            nn.Upsample(scale_factor=2, mode="bilinear"),
+            conv_bn_relu(dim, dim, 3, 1),
+            nn.Upsample(scale_factor=2, mode="bilinear"),
+            conv_bn_relu(dim, out, 3, 1),
+            nn.Conv2d(out, out, 1),
+        )
+        self.txt = nn.Linear(sentence_dim, out * kernel * kernel + num_biases)
+
+    def forward(self, fc: torch.Tensor, sentence: torch.Tensor) -> torch.Tensor:
+        x = self.vis(fc)
+        b, c, h, w = x.shape
+        params = self.txt(sentence)
+        weight = params[:, : -self.num_biases].reshape(b, 1, c, self.kernel, self.kernel)
+        bias = params[:, -self.num_biases :]
+        # One grouped conv over the batch: sample i is convolved with its own kernel.
+        out = F.conv2d(x.reshape(1, b * c, h, w), weight.reshape(b, c, self.kernel, self.kernel), padding=self.kernel // 2, groups=b)
+        out = out.reshape(b, 1, h, w)
+        return out + bias[:, :, None, None]
+
+
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, smooth: float = 1e-5) -> torch.Tensor:
+    prob = torch.sigmoid(logits).flatten(1)
+    target = target.flatten(1)
+    dice = 2 * (prob * target).sum(1) / (prob.sum(1) + target.sum(1) + smooth)
+    return 1 - dice.mean()
