@@ -9,7 +9,7 @@ from .models import ETOG, GroundingModel
 MODELS: dict[str, type[GroundingModel]] = {"backbone": GroundingModel, "res": ETOG}
 BACKBONE_KEYS = {
     "image_size", "context_length", "adapter_dim", "adapter_heads", "adapter_ffn_dim", "adapter_dropout",
-    "text_fusion_layers", "visual_fusion_layers", "train_position_embeddings", "batchnorm", "use_depth",
+    "text_fusion_layers", "visual_fusion_layers", "train_position_embeddings", "batchnorm", "use_depth", "random_seed",
 }
 DEFAULT_CONTEXT = {"res": 17, "rgs": 20, "rga": 20, "backbone": 17}
 

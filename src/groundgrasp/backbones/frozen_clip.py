@@ -50,6 +50,7 @@ class BackboneIdentity:
     weights: str | None  # "openai", an absolute file path, or None (random init)
     sha256: str | None  # of the local weight file, when there is one
     batchnorm: str = "frozen"
+    random_seed: int | None = None  # seed of the random init when weights is None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -57,7 +58,7 @@ class BackboneIdentity:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BackboneIdentity:
         fields = {k: d.get(k) for k in cls.__dataclass_fields__}
-        if fields.get("batchnorm") is None:
+        if fields.get("batchnorm") is None:  # older records
             fields["batchnorm"] = "frozen"
         return cls(**fields)
 
@@ -222,10 +223,18 @@ def _resolve_openai(spec: BackboneSpec) -> tuple[dict[str, torch.Tensor], str]:
     )
 
 
-def load_clip(name: str, weights: str | None, image_size: int, context_length: int) -> tuple[nn.Module, BackboneIdentity]:
-    """Build the CLIP for backbone `name` and load `weights` ("openai", a file path, or None)."""
+def load_clip(
+    name: str, weights: str | None, image_size: int, context_length: int, random_seed: int = 0
+) -> tuple[nn.Module, BackboneIdentity]:
+    """Build the CLIP for backbone `name` and load `weights` ("openai", a file path, or None).
+
+    Random weights come from their own generator seeded with `random_seed`, so a checkpoint
+    trained on a random backbone reloads onto the very same one.
+    """
     spec = get_backbone_spec(name)
-    model = build_clip(spec, image_size)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(random_seed)
+        model = build_clip(spec, image_size)
     text_ctx = model.positional_embedding.shape[0]
     if not 1 < context_length <= text_ctx:
         raise ValueError(f"backbone.context_length={context_length} must be in 2..{text_ctx}")
@@ -247,5 +256,6 @@ def load_clip(name: str, weights: str | None, image_size: int, context_length: i
         sd = read_state_dict(path)
         load_weights_into(model, spec, sd, str(path))
         source, sha = str(path), sha256_of(path)
-    identity = BackboneIdentity(spec.name, image_size, context_length, source, sha)
+    seed = random_seed if weights is None else None
+    identity = BackboneIdentity(spec.name, image_size, context_length, source, sha, random_seed=seed)
     return model, identity

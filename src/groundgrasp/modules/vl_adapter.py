@@ -217,6 +217,7 @@ class AdaptedBackbone(nn.Module):
         train_position_embeddings: bool | None = None,
         batchnorm: str = "frozen",
         use_depth: bool = False,
+        random_seed: int = 0,
     ):
         super().__init__()
         if batchnorm not in ("frozen", "train"):
@@ -226,7 +227,7 @@ class AdaptedBackbone(nn.Module):
         self.context_length = context_length
         self.image_size = image_size
         self.batchnorm = batchnorm
-        clip, identity = load_clip(spec.name, weights, image_size, context_length)
+        clip, identity = load_clip(spec.name, weights, image_size, context_length, random_seed)
         self.identity = BackboneIdentity(**{**identity.to_dict(), "batchnorm": batchnorm})
         clip.requires_grad_(False)
         self.clip = clip

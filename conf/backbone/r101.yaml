@@ -1,0 +1,15 @@
+# Frozen OpenAI CLIP r101 with the VL-adapter (defaults: the paper's).
+name: r101
+# "openai" (~/.cache/clip or open_clip's download), a local weight file, or null (random, tests only)
+weights: openai
+image_size: 416
+context_length: ${task.context_length}
+adapter_dim: 64
+adapter_heads: 4
+adapter_ffn_dim: 128
+adapter_dropout: 0.1
+text_fusion_layers: [4, 8, 12]
+visual_fusion_layers: [4, 8, 12]
+train_position_embeddings: null   # null: as the release (ViT: trained, ResNet: frozen)
+batchnorm: frozen                  # "train" reproduces the release (BN statistics update)
+random_seed: 0                     # seed of the random init when weights is null

@@ -1,0 +1,14 @@
+# A small CLIP-shaped model with random weights on the same code path, for tests and the quickstart.
+name: tiny
+weights: null
+image_size: 224
+context_length: ${task.context_length}
+adapter_dim: 64
+adapter_heads: 4
+adapter_ffn_dim: 128
+adapter_dropout: 0.1
+text_fusion_layers: [2, 4, 6]
+visual_fusion_layers: [2, 4, 6]
+train_position_embeddings: null
+batchnorm: frozen
+random_seed: 0

@@ -1,0 +1,12 @@
+checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: "best-epoch{epoch:03d}"
+  auto_insert_metric_name: false
+  monitor: ${task.monitor}
+  mode: ${task.monitor_mode}
+  save_last: true
+  save_top_k: 1
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step

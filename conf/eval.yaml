@@ -1,0 +1,18 @@
+# @package _global_
+# Evaluation: python src/eval.py task=res data=refcoco ckpt_path=path/to/best.ckpt
+defaults:
+  - _self_
+  - paths: default
+  - backbone: r50
+  - task: res
+  - data: synthetic_res
+  - trainer: cpu
+  - logger: none
+  - hydra: default
+  - experiment: null
+  - debug: null
+
+seed: 0
+threads: null
+ckpt_path: ???
+splits: null   # null: every test split of the dataset

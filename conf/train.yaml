@@ -1,0 +1,22 @@
+# @package _global_
+# Main training config: python src/train.py task=res backbone=r50 data=refcoco
+defaults:
+  - _self_
+  - paths: default
+  - backbone: r50
+  - task: res
+  - data: synthetic_res
+  - trainer: cpu
+  - logger: csv
+  - callbacks: default
+  - hydra: default
+  - experiment: null
+  - debug: null
+
+seed: 0
+# torch intra-op threads (null: all cores). Threads plus data-loader workers should not exceed
+# the cores: oversubscription slows a 2-core machine down by an order of magnitude.
+threads: null
+ckpt_path: null   # resume: a checkpoint path, or "last" for this run folder's last.ckpt
+test_after_training: true
+print_summary: true

@@ -1,0 +1,43 @@
+"""Letterboxing as the release does it: scale to fit, centre, pad with the CLIP mean colour."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+CLIP_MEAN = np.array([0.48145466, 0.4578275, 0.40821073], dtype=np.float32)
+CLIP_STD = np.array([0.26862954, 0.26130258, 0.27577711], dtype=np.float32)
+
+
+def letterbox_matrix(h: int, w: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and inverse 2x3 affine matrices mapping an (h, w) image into a size x size square."""
+    scale = min(size / h, size / w)
+    nh, nw = h * scale, w * scale
+    tx, ty = (size - nw) / 2, (size - nh) / 2
+    fwd = np.array([[scale, 0, tx], [0, scale, ty]], dtype=np.float64)
+    inv = np.array([[1 / scale, 0, -tx / scale], [0, 1 / scale, -ty / scale]], dtype=np.float64)
+    return fwd, inv
+
+
+def letterbox_image(img: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """RGB uint8 (h, w, 3) -> float32 normalised (3, size, size) and the inverse matrix."""
+    fwd, inv = letterbox_matrix(img.shape[0], img.shape[1], size)
+    pad = tuple(float(c) for c in CLIP_MEAN * 255)
+    out = cv2.warpAffine(img, fwd, (size, size), flags=cv2.INTER_CUBIC, borderValue=pad)
+    out = (out.astype(np.float32) / 255.0 - CLIP_MEAN) / CLIP_STD
+    return out.transpose(2, 0, 1), inv
+
+
+def letterbox_mask(mask: np.ndarray, size: int) -> np.ndarray:
+    fwd, _ = letterbox_matrix(mask.shape[0], mask.shape[1], size)
+    return cv2.warpAffine(mask.astype(np.uint8), fwd, (size, size), flags=cv2.INTER_NEAREST, borderValue=0)
+
+
+def unletterbox_probs(probs: torch.Tensor, inverse: torch.Tensor, sizes) -> list[torch.Tensor]:
+    """Warp (B, S, S) probabilities back to each image's original (h, w), cubic as the release."""
+    out = []
+    for p, m, (h, w) in zip(probs.detach().float().cpu().numpy(), inverse.cpu().numpy(), sizes):
+        back = cv2.warpAffine(p, m.astype(np.float64), (int(w), int(h)), flags=cv2.INTER_CUBIC, borderValue=0.0)
+        out.append(torch.from_numpy(back))
+    return out

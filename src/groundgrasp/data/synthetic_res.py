@@ -1,0 +1,143 @@
+"""A synthetic RefCOCO: pybullet tabletop scenes written in the refer toolkit's layout.
+
+    <root>/images/train2014/COCO_train2014_<id>.jpg
+    <root>/<dataset>/instances.json        polygons (the refer code breaks on RLE)
+    <root>/<dataset>/refs(unc).p
+
+Splits: train / val by scene; the test scenes' refs go to testA when the target is a YCB object
+and to testB when it is a primitive (RefCOCO splits testA/testB by object group too).
+Deterministic for a seed; written to a temporary folder and renamed at the end, so an
+interrupted generation never leaves a dataset that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ..sim.catalogue import CATALOGUE
+from ..sim.language import Referent, choose_expressions, grid_cell
+from ..sim.scene import Camera, TabletopWorld
+
+MIN_VISIBLE_PIXELS = 60
+
+
+def mask_to_polygons(mask: np.ndarray) -> list[list[float]]:
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return [c.reshape(-1).astype(float).tolist() for c in contours if len(c) >= 3]
+
+
+def scene_split(index: int, n: int) -> str:
+    frac = index / max(n, 1)
+    return "train" if frac < 0.7 else "val" if frac < 0.8 else "test"
+
+
+def generate_synthetic_refer(
+    root: str | Path,
+    dataset: str = "synthetic_res",
+    scenes: int = 400,
+    seed: int = 0,
+    width: int = 320,
+    height: int = 240,
+    min_objects: int = 4,
+    max_objects: int = 7,
+    sentences_per_ref: int = 3,
+    progress: bool = True,
+) -> Path:
+    root = Path(root)
+    if (root / dataset / "refs(unc).p").is_file():
+        return root
+    tmp = root.with_name(root.name + f".tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "images" / "train2014").mkdir(parents=True)
+    (tmp / dataset).mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    world = TabletopWorld(seed=seed)
+    cam = Camera(width, height)
+    categories = [{"id": i + 1, "name": it.name, "supercategory": it.group} for i, it in enumerate(CATALOGUE)]
+    cat_id = {it.name: i + 1 for i, it in enumerate(CATALOGUE)}
+    images, annotations, refs = [], [], []
+    ann_id = ref_id = sent_id = 0
+    # The test scenes are split into testA/testB by the target's group; give each scene order a
+    # fixed permutation so that every split sees a mix of scene sizes.
+    order = rng.permutation(scenes)
+    try:
+        for k in tqdm(range(scenes), desc=f"synthetic {dataset}", disable=not progress):
+            split = scene_split(int(order[k]), scenes)
+            n_obj = int(rng.integers(min_objects, max_objects + 1))
+            for _attempt in range(10):
+                objects = world.new_scene(rng, n_obj)
+                rgb, _depth, seg = world.render(cam)
+                masks = [(seg == o.body) for o in objects]
+                if all(m.sum() >= MIN_VISIBLE_PIXELS for m in masks):
+                    break
+            else:
+                continue  # persistently occluded objects: skip the scene
+            image_id = k + 1
+            file_name = f"COCO_train2014_{image_id:012d}.jpg"
+            cv2.imwrite(str(tmp / "images" / "train2014" / file_name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            images.append({"id": image_id, "file_name": file_name, "height": height, "width": width})
+            referents = []
+            for i, (o, m) in enumerate(zip(objects, masks)):
+                ys, xs = np.nonzero(m)
+                cx, cy = float(xs.mean()), float(ys.mean())
+                referents.append(Referent(i, o.item.name, o.colour, o.item.shape, (cx, cy), grid_cell(cx, cy, width, height)))
+            for o, m, r in zip(objects, masks, referents):
+                polys = mask_to_polygons(m)
+                if not polys:
+                    continue
+                ann_id += 1
+                ys, xs = np.nonzero(m)
+                bbox = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
+                annotations.append({"id": ann_id, "image_id": image_id, "category_id": cat_id[o.item.name], "segmentation": polys,
+                                    "area": float(m.sum()), "bbox": bbox, "iscrowd": 0})
+                exprs = choose_expressions(r, referents, rng, sentences_per_ref)
+                if not exprs:
+                    continue
+                ref_split = split if split != "test" else ("testA" if o.item.group == "ycb" else "testB")
+                sentences = []
+                for text, kind in exprs:
+                    sent_id += 1
+                    sentences.append({"sent": text, "raw": text, "tokens": text.split(), "sent_id": sent_id, "kind": kind})
+                ref_id += 1
+                refs.append({"ref_id": ref_id, "ann_id": ann_id, "image_id": image_id, "split": ref_split,
+                             "category_id": cat_id[o.item.name], "file_name": file_name, "sentences": sentences,
+                             "sent_ids": [s["sent_id"] for s in sentences]})
+    finally:
+        world.close()
+    with open(tmp / dataset / "instances.json", "w") as f:
+        json.dump({"images": images, "annotations": annotations, "categories": categories}, f)
+    with open(tmp / dataset / "refs(unc).p", "wb") as f:
+        pickle.dump(refs, f)
+    if root.exists():  # another process finished first, or an older partial folder: keep the complete one
+        if (root / dataset / "refs(unc).p").is_file():
+            shutil.rmtree(tmp, ignore_errors=True)
+            return root
+        shutil.rmtree(root)
+    os.replace(tmp, root)
+    return root
+
+
+def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Generate the synthetic RES dataset in the refer layout")
+    ap.add_argument("--root", default="data/synthetic_res")
+    ap.add_argument("--scenes", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    a = ap.parse_args()
+    out = generate_synthetic_refer(a.root, scenes=a.scenes, seed=a.seed, width=a.width, height=a.height)
+    print(f"synthetic RES dataset in {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,3 @@
+from .segmentation import ReferringSegmentationMetrics
+
+__all__ = ["ReferringSegmentationMetrics"]

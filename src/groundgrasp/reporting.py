@@ -1,0 +1,14 @@
+"""Result tables in the paper's layout."""
+
+from __future__ import annotations
+
+
+def format_res_table(results: dict[str, dict[str, float]]) -> str:
+    """mIoU per split (the paper's table), then oIoU and Prec@X per split, in percent."""
+    splits = list(results)
+    cols = ["mIoU", "oIoU"] + sorted({k for r in results.values() for k in r if k.startswith("Prec@")})
+    width = max(8, *(len(s) for s in splits)) + 2
+    lines = ["".join(f"{h:>{width}}" for h in ["metric", *splits])]
+    for c in cols:
+        lines.append("".join([f"{c:>{width}}"] + [f"{100 * results[s].get(c, float('nan')):>{width}.2f}" for s in splits]))
+    return "\n".join(lines)

@@ -1,0 +1,163 @@
+"""Headless pybullet tabletop scenes: objects from the catalogue dropped on a table, rendered.
+
+One physics world is reused across scenes (bodies are removed, the simulation is not reset),
+and shapes are created once per catalogue item and shared between bodies.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from .catalogue import CATALOGUE, COLOURS, CatalogueItem, cached_mesh_files
+
+TABLE_HALF = 0.6  # the table is larger than any camera footprint, so depth never sees the void
+
+
+@dataclass
+class SceneObject:
+    body: int
+    item: CatalogueItem
+    colour: str
+
+
+@dataclass(frozen=True)
+class Camera:
+    width: int = 320
+    height: int = 240
+    fov: float = 50.0
+    eye: tuple[float, float, float] = (0.0, -0.42, 0.55)  # angled, looking at the table centre
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    near: float = 0.05
+    far: float = 2.0
+
+
+class TabletopWorld:
+    """A table and a set of objects; `new_scene` resamples until the scene is sane."""
+
+    def __init__(self, workspace: tuple[float, float] = (0.36, 0.26), seed: int = 0):
+        self.client = p.connect(p.DIRECT)
+        p.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        p.setPhysicsEngineParameter(numSolverIterations=20, physicsClientId=self.client)
+        self.workspace = workspace
+        table_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01], physicsClientId=self.client)
+        table_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01], rgbaColor=[0.62, 0.55, 0.47, 1], physicsClientId=self.client)
+        self.table = p.createMultiBody(0, table_col, table_vis, basePosition=[0, 0, -0.01], physicsClientId=self.client)
+        self._shapes: dict[str, tuple[int, int, float]] = {}
+        self.objects: list[SceneObject] = []
+
+    def close(self) -> None:
+        if p.isConnected(self.client):
+            p.disconnect(self.client)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _shape(self, item: CatalogueItem) -> tuple[int, int, float]:
+        """(collision id, visual id, half height) for an item, created once."""
+        if item.name in self._shapes:
+            return self._shapes[item.name]
+        c = self.client
+        if item.ycb_id:
+            vis_file, col_file = cached_mesh_files(item)
+            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(col_file), physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_MESH, fileName=str(vis_file), physicsClientId=c)
+            import trimesh
+
+            half = float(trimesh.load_mesh(col_file).extents[2]) / 2
+        elif item.primitive == "box":
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(item.size), physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=list(item.size), physicsClientId=c)
+            half = item.size[2]
+        elif item.primitive == "sphere":
+            col = p.createCollisionShape(p.GEOM_SPHERE, radius=item.size[0], physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_SPHERE, radius=item.size[0], physicsClientId=c)
+            half = item.size[0]
+        else:  # cylinder
+            r, h = item.size
+            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=r, height=h, physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_CYLINDER, radius=r, length=h, physicsClientId=c)
+            half = h / 2
+        if col < 0 or vis < 0:
+            from .catalogue import MeshError
+
+            raise MeshError(f"pybullet could not create the shape of {item.name!r}")
+        self._shapes[item.name] = (col, vis, half)
+        return self._shapes[item.name]
+
+    def clear(self) -> None:
+        for o in self.objects:
+            p.removeBody(o.body, physicsClientId=self.client)
+        self.objects = []
+
+    def _choose(self, rng: np.random.Generator, n: int, duplicate_prob: float) -> list[tuple[CatalogueItem, str]]:
+        picks: list[tuple[CatalogueItem, str]] = []
+        while len(picks) < n:
+            item = CATALOGUE[rng.integers(len(CATALOGUE))]
+            colour = item.colours[rng.integers(len(item.colours))]
+            picks.append((item, colour))
+            if len(picks) < n and rng.random() < duplicate_prob:
+                r = rng.random()
+                if r < 0.5:  # an identical duplicate: only position tells them apart
+                    picks.append((item, colour))
+                elif r < 0.75 and len(item.colours) > 1:  # same category, another colour
+                    picks.append((item, next(c for c in item.colours if c != colour)))
+                else:  # same colour, another category
+                    same = [it for it in CATALOGUE if colour in it.colours and it.name != item.name]
+                    picks.append((same[rng.integers(len(same))], colour))
+        return picks[:n]
+
+    def new_scene(self, rng: np.random.Generator, n_objects: int, duplicate_prob: float = 0.6, max_tries: int = 20, settle_steps: int = 120) -> list[SceneObject]:
+        """Drop `n_objects` objects; resample scenes that explode or lose an object off the table."""
+        for _ in range(max_tries):
+            self.clear()
+            placed: list[tuple[float, float]] = []
+            for item, colour in self._choose(rng, n_objects, duplicate_prob):
+                col, vis, half = self._shape(item)
+                for _ in range(50):
+                    x = rng.uniform(-self.workspace[0] / 2, self.workspace[0] / 2)
+                    y = rng.uniform(-self.workspace[1] / 2, self.workspace[1] / 2)
+                    if all(math.hypot(x - a, y - b) > 0.07 for a, b in placed):
+                        break
+                placed.append((x, y))
+                orn = p.getQuaternionFromEuler([0, 0, rng.uniform(-math.pi, math.pi)])
+                body = p.createMultiBody(0.1, col, vis, basePosition=[x, y, half + 0.005], baseOrientation=orn, physicsClientId=self.client)
+                rgb = COLOURS[colour]
+                p.changeVisualShape(body, -1, rgbaColor=[*rgb, 1], physicsClientId=self.client)
+                p.changeDynamics(body, -1, lateralFriction=0.8, physicsClientId=self.client)
+                self.objects.append(SceneObject(body, item, colour))
+            for _ in range(settle_steps):
+                p.stepSimulation(physicsClientId=self.client)
+            if self._sane():
+                return self.objects
+        raise RuntimeError(f"could not build a stable scene of {n_objects} objects in {max_tries} tries")
+
+    def _sane(self) -> bool:
+        for o in self.objects:
+            pos, _ = p.getBasePositionAndOrientation(o.body, physicsClientId=self.client)
+            vel, _ = p.getBaseVelocity(o.body, physicsClientId=self.client)
+            if pos[2] < -0.005 or abs(pos[0]) > TABLE_HALF - 0.05 or abs(pos[1]) > TABLE_HALF - 0.05:
+                return False  # fell off the table or through it
+            if np.linalg.norm(vel) > 0.5:
+                return False  # still flying: an exploding contact
+        return True
+
+    def render(self, cam: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """RGB uint8 (H, W, 3), metric depth in metres (H, W), body-id segmentation (H, W)."""
+        view = p.computeViewMatrix(cam.eye, cam.target, [0, 0, 1])
+        proj = p.computeProjectionMatrixFOV(cam.fov, cam.width / cam.height, cam.near, cam.far)
+        _, _, rgba, zbuf, seg = p.getCameraImage(
+            cam.width, cam.height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
+            lightDirection=[0.3, -0.4, 1.0], physicsClientId=self.client,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3].copy()
+        zbuf = np.asarray(zbuf, dtype=np.float32).reshape(cam.height, cam.width)
+        depth = cam.far * cam.near / (cam.far - (cam.far - cam.near) * zbuf)
+        seg = np.asarray(seg, dtype=np.int32).reshape(cam.height, cam.width)
+        return rgb, depth, seg

@@ -1,0 +1,154 @@
+"""The Lightning module that wraps any groundgrasp model for training and evaluation."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import lightning as L
+import torch
+
+from .. import __version__
+from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity
+from ..factory import model_from_config
+from ..metrics import ReferringSegmentationMetrics
+from .schedules import build_scheduler
+
+log = logging.getLogger(__name__)
+
+
+class GroundingTask(L.LightningModule):
+    """Trains the trainable parts of a groundgrasp model; the frozen CLIP never leaves memory.
+
+    Built from plain arguments only (`model` is the model's config dict), so that
+    `GroundingTask.load_from_checkpoint(path)` rebuilds it, frozen CLIP first.
+    """
+
+    def __init__(
+        self,
+        model: dict[str, Any],
+        optimizer: dict[str, Any] | None = None,
+        scheduler: dict[str, Any] | None = None,
+        metrics: dict[str, Any] | None = None,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = model_from_config(model)
+        self.optimizer_cfg = {"lr": 5e-5, "weight_decay": 0.01, **(optimizer or {})}
+        self.scheduler_cfg = scheduler or {"name": "constant"}
+        metrics = metrics or {}
+        self.metrics_cfg = metrics
+        self.val_metrics = self._make_metrics(metrics)
+        # one metric per test dataloader (split), made when the split is first seen
+        self.test_metrics: dict[int, ReferringSegmentationMetrics] = {}
+        self.test_results: dict[int, dict[str, float]] = {}
+
+    def _make_metrics(self, cfg: dict[str, Any]):
+        return ReferringSegmentationMetrics(
+            threshold=cfg.get("threshold", 0.35), precision_at=tuple(cfg.get("precision_at", (0.5, 0.7, 0.9)))
+        )
+
+    # -- steps -----------------------------------------------------------------------------
+    def forward(self, batch: dict[str, Any]):
+        return self.model(batch["image"], batch["tokens"], batch.get("depth"))
+
+    def training_step(self, batch, batch_idx):
+        out = self(batch)
+        loss = self.model.loss(out, batch["mask"])
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"non-finite training loss {loss.item()} at global step {self.global_step} "
+                f"(epoch {self.current_epoch}, batch {batch_idx}); stopping instead of training on"
+            )
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch["image"].shape[0])
+        return loss
+
+    def _eval_step(self, batch, metrics, stage: str):
+        out = self(batch)
+        loss = self.model.loss(out, batch["mask"])
+        probs = torch.sigmoid(out.logits.float())[:, 0]
+        if "orig_mask" in batch:  # score on masks warped back to each image's original size
+            from ..data.letterbox import unletterbox_probs
+
+            probs = unletterbox_probs(probs, batch["inverse_affine"], [m.shape for m in batch["orig_mask"]])
+            metrics.update(probs, batch["orig_mask"])
+        else:
+            metrics.update(probs, batch["mask"][:, 0])
+        self.log(f"{stage}/loss", loss, batch_size=batch["image"].shape[0], sync_dist=True, add_dataloader_idx=False)
+        return out
+
+    def validation_step(self, batch, batch_idx):
+        return self._eval_step(batch, self.val_metrics, "val")
+
+    def test_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        if dataloader_idx not in self.test_metrics:
+            self.test_metrics[dataloader_idx] = self._make_metrics(self.metrics_cfg).to(self.device)
+        return self._eval_step(batch, self.test_metrics[dataloader_idx], "test")
+
+    def on_test_epoch_start(self):
+        self.test_metrics, self.test_results = {}, {}
+
+    def on_validation_epoch_end(self):
+        self._log_metrics(self.val_metrics, "val")
+
+    def on_test_epoch_end(self):
+        for idx, metric in sorted(self.test_metrics.items()):
+            self.test_results[idx] = {k: float(v) for k, v in metric.compute().items()}
+            metric.reset()
+
+    def _log_metrics(self, metrics, stage: str):
+        values = metrics.compute()
+        self.log_dict({f"{stage}/{k}": v for k, v in values.items()}, prog_bar=True)
+        metrics.reset()
+
+    # -- optimisation ------------------------------------------------------------------------
+    def configure_optimizers(self):
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        cfg = dict(self.optimizer_cfg)
+        name = cfg.pop("name", "adamw").lower()
+        if name == "adamw":
+            opt = torch.optim.AdamW(params, **cfg)
+        elif name == "adam":
+            opt = torch.optim.Adam(params, **cfg)
+        else:
+            raise ValueError(f"task.optimizer.name must be adamw or adam, got {name!r}")
+        sched = build_scheduler(opt, self.scheduler_cfg, self._total_steps())
+        if sched is None:
+            return opt
+        return {"optimizer": opt, "lr_scheduler": sched}
+
+    def _total_steps(self) -> int:
+        try:
+            return max(int(self.trainer.estimated_stepping_batches), 1)
+        except Exception:
+            return 1
+
+    # -- frozen backbone in and out of checkpoints ----------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        keep = set(self.model.backbone.persistent_backbone_buffers())
+        checkpoint["state_dict"] = {
+            k: v
+            for k, v in checkpoint["state_dict"].items()
+            if not k.startswith(CHECKPOINT_BACKBONE_PREFIX) or k.removeprefix(CHECKPOINT_BACKBONE_PREFIX) in keep
+        }
+        checkpoint[META_KEY] = {
+            "version": __version__,
+            "backbone_identity": self.model.identity.to_dict(),
+            "model_config": self.model.config,
+            "backbone_buffers": sorted(keep),
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        meta = checkpoint.get(META_KEY)
+        if meta is None:
+            from ..checkpoint import CheckpointError
+
+            raise CheckpointError("not a groundgrasp checkpoint (no 'groundgrasp' record)")
+        check_identity(self.model.identity, meta["backbone_identity"], "checkpoint")
+        # Complete the adapter-only state with this model's own frozen CLIP, so that Lightning's
+        # strict load still catches any missing or unexpected trainable key.
+        state = checkpoint["state_dict"]
+        for k, v in self.state_dict().items():
+            if k.startswith(CHECKPOINT_BACKBONE_PREFIX) and k not in state:
+                state[k] = v
+

@@ -1,0 +1,178 @@
+"""`train(cfg)` and `evaluate(cfg)`: plain functions over a composed Hydra config.
+
+`src/train.py` and `src/eval.py` are thin `@hydra.main` wrappers around these, so tests and
+sweeps call them directly.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..checkpoint import CheckpointError, validate_checkpoint_file
+from .module import GroundingTask
+
+log = logging.getLogger(__name__)
+
+BACKBONE_ARGS = (
+    "name", "weights", "image_size", "context_length", "adapter_dim", "adapter_heads", "adapter_ffn_dim",
+    "adapter_dropout", "text_fusion_layers", "visual_fusion_layers", "train_position_embeddings", "batchnorm",
+    "random_seed",
+)
+
+
+def model_config(cfg: DictConfig) -> dict[str, Any]:
+    """The plain model config (task, backbone args, model args) that rebuilds the model."""
+    bb = OmegaConf.to_container(cfg.backbone, resolve=True)
+    backbone = {k: bb[k] for k in BACKBONE_ARGS if k in bb}
+    for k in ("text_fusion_layers", "visual_fusion_layers"):
+        if backbone.get(k) is not None:
+            backbone[k] = list(backbone[k])
+    return {"task": cfg.task.name, "backbone": backbone, **OmegaConf.to_container(cfg.task.model, resolve=True)}
+
+
+def _check_task(cfg: DictConfig) -> None:
+    if not cfg.task.get("implemented", True):
+        raise NotImplementedError(
+            f"task={cfg.task.name} composes but is not implemented yet (its model and data arrive with their own issue); "
+            "task=res is available"
+        )
+
+
+def _setup_threads(cfg: DictConfig) -> None:
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
+    torch.set_flush_denormal(True)  # cheap insurance against denormal slow-downs on CPU
+
+
+def _output_dir(cfg: DictConfig) -> Path:
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def write_run_record(out: Path, cfg: DictConfig, module: GroundingTask) -> None:
+    """Keep what reproduces the run: composed config, git commit, package versions, backbone."""
+    OmegaConf.save(cfg, out / "config.yaml", resolve=True)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                                cwd=Path(__file__).parent).stdout.strip() or None
+    except Exception:
+        commit = None
+    pkgs = {}
+    for name in ("torch", "lightning", "open_clip_torch", "torchmetrics", "hydra-core", "groundgrasp", "pybullet"):
+        try:
+            pkgs[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    record = {"git_commit": commit, "python": platform.python_version(), "packages": pkgs,
+              "backbone_identity": module.model.identity.to_dict(), "parameters": module.model.parameter_summary()}
+    (out / "run_record.json").write_text(json.dumps(record, indent=2))
+
+
+def _loggers(cfg: DictConfig):
+    return [hydra.utils.instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
+
+
+def _callbacks(cfg: DictConfig):
+    return [hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+
+
+def build_module(cfg: DictConfig) -> GroundingTask:
+    return GroundingTask(
+        model=model_config(cfg),
+        optimizer=OmegaConf.to_container(cfg.task.optimizer, resolve=True),
+        scheduler=OmegaConf.to_container(cfg.task.scheduler, resolve=True),
+        metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True),
+    )
+
+
+def build_datamodule(cfg: DictConfig):
+    return hydra.utils.instantiate(cfg.data, image_size=cfg.backbone.image_size, context_length=cfg.backbone.context_length)
+
+
+def resolve_ckpt_path(ckpt: str | None, out: Path) -> str | None:
+    if ckpt in (None, ""):
+        return None
+    if ckpt == "last":
+        path = out / "checkpoints" / "last.ckpt"
+        if not path.is_file():
+            raise CheckpointError(f"ckpt_path=last but {path} does not exist; pass the run folder's checkpoint path")
+        return str(path)
+    return str(ckpt)
+
+
+def _metrics_to_floats(d: dict[str, Any]) -> dict[str, float]:
+    return {k: float(v) for k, v in d.items()}
+
+
+def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
+    """Train (and by default test) the model `cfg` describes. Returns (metrics, objects)."""
+    _check_task(cfg)
+    _setup_threads(cfg)
+    L.seed_everything(cfg.seed, workers=True)
+    out = _output_dir(cfg)
+    datamodule = build_datamodule(cfg)
+    module = build_module(cfg)
+    if cfg.get("print_summary", True):
+        print(module.model.format_parameter_summary(), flush=True)
+    ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), out)
+    if ckpt_path:
+        validate_checkpoint_file(ckpt_path, module.model.identity)  # before any training starts
+    write_run_record(out, cfg, module)
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=_callbacks(cfg), logger=_loggers(cfg) or False,
+                                                 default_root_dir=str(out))
+    trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
+    metrics = _metrics_to_floats(trainer.callback_metrics)
+    if cfg.get("test_after_training", True):
+        best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+        results = run_test(trainer, module, datamodule, best or None, out)
+        metrics.update({f"test/{split}/{k}": v for split, r in results.items() for k, v in r.items()})
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics, {"trainer": trainer, "module": module, "datamodule": datamodule, "output_dir": out}
+
+
+def run_test(trainer: L.Trainer, module: GroundingTask, datamodule, ckpt_path: str | None, out: Path) -> dict[str, dict[str, float]]:
+    """Evaluate every test split; print one table and save it as JSON."""
+    from ..reporting import format_res_table
+
+    datamodule.setup("test")
+    splits = list(datamodule.test_sets)
+    trainer.test(module, datamodule=datamodule, ckpt_path=ckpt_path, verbose=False)
+    results = {split: module.test_results[i] for i, split in enumerate(splits)}
+    table = format_res_table(results)
+    print(table, flush=True)
+    (out / "test_metrics.json").write_text(json.dumps({"checkpoint": ckpt_path, "splits": results}, indent=2))
+    return results
+
+
+def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Evaluate `cfg.ckpt_path` on every test split of `cfg.data`."""
+    _check_task(cfg)
+    _setup_threads(cfg)
+    L.seed_everything(cfg.seed, workers=True)
+    out = _output_dir(cfg)
+    module = build_module(cfg)
+    ckpt = validate_checkpoint_file(cfg.ckpt_path, module.model.identity)
+    # The model must be rebuilt as it was trained (decoder sizes and all), not as this config says.
+    trained = ckpt["groundgrasp"]["model_config"]
+    if trained != module.model.config:
+        module = GroundingTask(model={**trained, "backbone": {**trained["backbone"], "weights": module.model.config["backbone"]["weights"]}},
+                               metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True))
+    datamodule = build_datamodule(cfg)
+    if cfg.get("splits"):
+        datamodule.test_splits = list(cfg.splits)
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, logger=False, default_root_dir=str(out))
+    results = run_test(trainer, module, datamodule, str(cfg.ckpt_path), out)
+    return results, {"trainer": trainer, "module": module, "output_dir": out}
+
