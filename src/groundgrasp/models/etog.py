@@ -8,7 +8,12 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from ..modules.decoder import DynamicKernelProjector, PixelSentenceFusion, PixelWordsDecoder, dice_loss
+from ..modules.decoder import (
+    DynamicKernelProjector,
+    PixelSentenceFusion,
+    PixelWordsDecoder,
+    dice_loss,
+)
 from .base import GroundingModel
 
 

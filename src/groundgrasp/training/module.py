@@ -74,7 +74,7 @@ class GroundingTask(L.LightningModule):
             metrics.update(probs, batch["orig_mask"])
         else:
             metrics.update(probs, batch["mask"][:, 0])
-        self.log(f"{stage}/loss", loss, batch_size=batch["image"].shape[0], sync_dist=True, add_dataloader_idx=False)
+        self.log(f"{stage}/loss", loss, batch_size=batch["image"].shape[0], sync_dist=True)
         return out
 
     def validation_step(self, batch, batch_idx):

@@ -130,7 +130,9 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     if ckpt_path:
         validate_checkpoint_file(ckpt_path, module.model.identity)  # before any training starts
     write_run_record(out, cfg, module)
-    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=_callbacks(cfg), logger=_loggers(cfg) or False,
+    loggers = _loggers(cfg)
+    callbacks = [c for c in _callbacks(cfg) if loggers or not isinstance(c, L.pytorch.callbacks.LearningRateMonitor)]
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False,
                                                  default_root_dir=str(out))
     trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     metrics = _metrics_to_floats(trainer.callback_metrics)

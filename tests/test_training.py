@@ -1,0 +1,152 @@
+"""Training touches only the trainable parts; checkpoints hold only them and reload exactly."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+from conftest import ROOT, compose, tiny_train_overrides
+
+from groundgrasp.checkpoint import CheckpointError, read_checkpoint, validate_checkpoint_file
+from groundgrasp.data.refer import collate
+from groundgrasp.training.module import GroundingTask
+from groundgrasp.training.run import build_module, evaluate, train
+
+
+def tiny_task(**backbone):
+    bb = {"name": "tiny", "weights": None, "image_size": 128, "context_length": 17, **backbone}
+    return GroundingTask(model={"task": "res", "backbone": bb, "dim": 64, "decoder_ffn_dim": 64}, optimizer={"lr": 1e-3})
+
+
+def random_batch(n=2, size=128):
+    tokens = torch.randint(1, 49000, (n, 17))
+    tokens[:, -1] = 49407
+    mask = torch.zeros(n, 1, size, size)
+    mask[:, :, 30:70, 40:90] = 1
+    return {"image": torch.randn(n, 3, size, size), "tokens": tokens, "mask": mask}
+
+
+@pytest.mark.parametrize("batchnorm", ["frozen"])
+def test_training_step_changes_adapter_only(batchnorm):
+    task = tiny_task(batchnorm=batchnorm)
+    task.train()
+    frozen_before = {k: v.clone() for k, v in task.model.backbone.clip.state_dict().items()}
+    adapter_before = {k: v.clone() for k, v in task.model.backbone.adapter.state_dict().items()}
+    opt = torch.optim.AdamW([p for p in task.parameters() if p.requires_grad], lr=1e-3)
+    for _ in range(2):
+        loss = task.model.loss(task(random_batch()), random_batch()["mask"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = task.model.backbone.clip.state_dict()
+    assert all(torch.equal(v, after[k]) for k, v in frozen_before.items()), "a frozen CLIP tensor changed"
+    assert any("running_mean" in k for k in frozen_before)  # BatchNorm statistics were among them
+    changed = [k for k, v in task.model.backbone.adapter.state_dict().items() if not torch.equal(v, adapter_before[k])]
+    assert len(changed) > 10
+
+
+def test_optimizer_gets_only_trainable_parameters():
+    task = tiny_task()
+    opt = task.configure_optimizers()
+    opt = opt["optimizer"] if isinstance(opt, dict) else opt
+    n_opt = sum(p.numel() for g in opt.param_groups for p in g["params"])
+    assert n_opt == task.model.parameter_summary()["trainable"]
+
+
+@pytest.fixture(scope="module")
+def trained_run(synthetic_root, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("run")
+    cfg = compose(tiny_train_overrides(synthetic_root, tmp), output_dir=tmp / "out")
+    metrics, objects = train(cfg)
+    return cfg, metrics, objects
+
+
+def test_checkpoint_holds_no_backbone_and_reloads_exactly(trained_run, synthetic_root):
+    cfg, metrics, objects = trained_run
+    last = objects["output_dir"] / "checkpoints" / "last.ckpt"
+    ckpt = read_checkpoint(last)
+    assert not [k for k in ckpt["state_dict"] if k.startswith("model.backbone.clip.")]
+    assert any(k.startswith("model.backbone.adapter.") for k in ckpt["state_dict"])
+    assert ckpt["optimizer_states"] and ckpt["lr_schedulers"]
+    ident = ckpt["groundgrasp"]["backbone_identity"]
+    assert ident["arch"] == "tiny" and ident["image_size"] == 128 and ident["context_length"] == 17
+    # a full checkpoint of the whole module would be several times larger
+    module = objects["module"].eval()
+    fresh = GroundingTask.load_from_checkpoint(last).eval()
+    dm = objects["datamodule"]
+    batch = collate([dm.val_set[i] for i in range(3)])
+    with torch.no_grad():
+        a, b = module(batch).logits, fresh(batch).logits
+    assert torch.equal(a, b)
+
+
+def test_train_writes_run_record_and_metrics(trained_run):
+    cfg, metrics, objects = trained_run
+    out = objects["output_dir"]
+    for f in ("config.yaml", "run_record.json", "metrics.json", "test_metrics.json"):
+        assert (out / f).is_file(), f
+    assert "val/mIoU" in metrics and "test/val/mIoU" in metrics and "test/testB/Prec@0.5" in metrics
+
+
+def test_checkpoint_of_another_backbone_is_refused(trained_run):
+    _, _, objects = trained_run
+    last = objects["output_dir"] / "checkpoints" / "last.ckpt"
+    other = tiny_task().model.identity.__class__("tiny_vit", 128, 17, None, None, random_seed=0)
+    with pytest.raises(CheckpointError, match="arch='tiny'.*arch='tiny_vit'"):
+        validate_checkpoint_file(last, other)
+
+
+def test_checkpoint_onto_other_weights_warns(trained_run):
+    _, _, objects = trained_run
+    last = objects["output_dir"] / "checkpoints" / "last.ckpt"
+    with pytest.warns(UserWarning, match="trained on tiny weights RANDOM"):
+        GroundingTask.load_from_checkpoint(last, model={**read_checkpoint(last)["hyper_parameters"]["model"],
+                                                         "backbone": {"name": "tiny", "weights": None, "image_size": 128,
+                                                                      "context_length": 17, "random_seed": 1}})
+
+
+def test_truncated_checkpoint_is_refused(trained_run, tmp_path):
+    _, _, objects = trained_run
+    data = (objects["output_dir"] / "checkpoints" / "last.ckpt").read_bytes()
+    (tmp_path / "cut.ckpt").write_bytes(data[: len(data) // 3])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        read_checkpoint(tmp_path / "cut.ckpt")
+
+
+def test_eval_entry_evaluates_every_split(trained_run, synthetic_root, tmp_path):
+    cfg, _, objects = trained_run
+    last = objects["output_dir"] / "checkpoints" / "last.ckpt"
+    ecfg = compose(tiny_train_overrides(synthetic_root, tmp_path)[:1] + [
+        f"data.root={synthetic_root}", f"ckpt_path={last}", "trainer.limit_test_batches=1", "backbone.image_size=128",
+        "task.model.dim=64", "task.model.decoder_ffn_dim=64"], config_name="eval", output_dir=tmp_path / "eval")
+    results, _ = evaluate(ecfg)
+    assert set(results) == {"val", "testA", "testB"}
+    assert (tmp_path / "eval" / "test_metrics.json").is_file()
+
+
+# -- every composition in conf/ ------------------------------------------------------------
+BACKBONES = ["r50", "r101", "vitb16", "tiny", "tiny_vit"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_every_backbone_with_res_instantiates(backbone, tmp_path):
+    over = [f"backbone={backbone}", "backbone.weights=null", f"paths.log_dir={tmp_path}"]
+    cfg = compose(over, output_dir=tmp_path)
+    module = build_module(cfg)
+    assert module.model.identity.arch == backbone
+
+
+@pytest.mark.parametrize("task", ["rgs", "rga"])
+def test_unimplemented_tasks_compose_and_fail_clearly(task, tmp_path):
+    cfg = compose([f"task={task}", "backbone=tiny", f"paths.log_dir={tmp_path}"], output_dir=tmp_path)
+    assert cfg.backbone.context_length == 20
+    with pytest.raises(NotImplementedError, match=f"task={task} composes but is not implemented"):
+        train(cfg)
+
+
+def test_train_cfg_job_composes_for_rgs_r101():
+    r = subprocess.run([sys.executable, "src/train.py", "task=rgs", "backbone=r101", "--cfg", "job"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "name: r101" in r.stdout and "context_length: 20" in r.stdout
