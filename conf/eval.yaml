@@ -14,5 +14,6 @@ defaults:
 
 seed: 0
 threads: null
+channels_last: false
 ckpt_path: ???
 splits: null   # null: every test split of the dataset

@@ -20,3 +20,4 @@ threads: null
 ckpt_path: null   # resume: a checkpoint path, or "last" for this run folder's last.ckpt
 test_after_training: true
 print_summary: true
+channels_last: false   # convert the model and inputs to channels-last (faster convolutions)

@@ -10,3 +10,6 @@ checkpoint:
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
+pictures:
+  _target_: groundgrasp.visualise.ValidationPictures
+  samples: ${task.visualise.samples}

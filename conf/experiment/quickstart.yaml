@@ -1,7 +1,9 @@
 # @package _global_
 # ETOG on the bundled synthetic tabletop data, on a 2-core CPU in about 10 minutes:
 #   python src/train.py experiment=quickstart
-# A small random-weight CLIP (backbone=tiny), 224 px, a 128-wide decoder, a wall-clock budget.
+# Chosen to fit the budget: a small random-weight CLIP (backbone=tiny) at 224 px, a 64-wide
+# decoder, no dropout (attention dropout doubles a CPU step and a 7-minute run does not overfit),
+# bf16 autocast, channels-last, a cosine schedule over a wall-clock budget.
 defaults:
   - override /backbone: tiny
   - override /task: res
@@ -10,21 +12,25 @@ defaults:
 threads: 2
 backbone:
   image_size: 224
+  adapter_dropout: 0.0
 task:
   model:
-    dim: 128
-    decoder_ffn_dim: 128
+    dim: 64
+    decoder_ffn_dim: 64
+    decoder_dropout: 0.0
   optimizer:
     lr: 1.0e-3
   scheduler:
     name: cosine
     warmup_steps: 50
+    time_budget_s: 420
 data:
   batch_size: 16
   eval_batch_size: 32
   synthetic:
-    scenes: 500
+    scenes: 600
 trainer:
-  max_epochs: 8
-  max_time: "00:00:07:30"
+  max_epochs: 12
+  max_time: "00:00:07:00"
   precision: bf16-mixed
+channels_last: true

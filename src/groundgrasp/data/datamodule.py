@@ -41,9 +41,13 @@ class ReferringDataModule(L.LightningDataModule):
         self.allowed_splits = ("train", "val", "testA", "testB") if self.synthetic else None
 
     def prepare_data(self) -> None:
-        if self.synthetic and not (self.root / self.dataset / f"refs({self.split_by}).p").is_file():
-            from .synthetic_res import generate_synthetic_refer
+        if not self.synthetic:
+            return
+        from .synthetic_res import check_cached_settings, generate_synthetic_refer
 
+        if (self.root / self.dataset / f"refs({self.split_by}).p").is_file():
+            check_cached_settings(self.root, **self.synthetic)
+        else:
             log.info("generating the synthetic RES dataset under %s", self.root)
             generate_synthetic_refer(self.root, dataset=self.dataset, **self.synthetic)
 

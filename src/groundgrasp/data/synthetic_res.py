@@ -27,6 +27,20 @@ from ..sim.language import Referent, choose_expressions, grid_cell
 from ..sim.scene import Camera, TabletopWorld
 
 MIN_VISIBLE_PIXELS = 60
+GENERATION_RECORD = "generation.json"  # the settings a cached dataset was made with
+
+
+def check_cached_settings(root: Path, **settings) -> None:
+    """Refuse a cached synthetic dataset made with other settings instead of silently using it."""
+    record = Path(root) / GENERATION_RECORD
+    if not record.is_file():
+        return
+    made = json.loads(record.read_text())
+    differ = {k: (made.get(k), v) for k, v in settings.items() if k in made and made[k] != v}
+    if differ:
+        details = ", ".join(f"{k}={old} (asked {new})" for k, (old, new) in differ.items())
+        raise RuntimeError(f"{root} was generated with {details}; delete that folder to regenerate it, "
+                           "or point data.root elsewhere")
 
 
 def mask_to_polygons(mask: np.ndarray) -> list[list[float]]:
@@ -116,6 +130,9 @@ def generate_synthetic_refer(
         json.dump({"images": images, "annotations": annotations, "categories": categories}, f)
     with open(tmp / dataset / "refs(unc).p", "wb") as f:
         pickle.dump(refs, f)
+    settings = {"scenes": scenes, "seed": seed, "width": width, "height": height, "min_objects": min_objects,
+                "max_objects": max_objects, "sentences_per_ref": sentences_per_ref}
+    (tmp / GENERATION_RECORD).write_text(json.dumps(settings, indent=2))
     if root.exists():  # another process finished first, or an older partial folder: keep the complete one
         if (root / dataset / "refs(unc).p").is_file():
             shutil.rmtree(tmp, ignore_errors=True)

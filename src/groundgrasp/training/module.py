@@ -30,10 +30,14 @@ class GroundingTask(L.LightningModule):
         optimizer: dict[str, Any] | None = None,
         scheduler: dict[str, Any] | None = None,
         metrics: dict[str, Any] | None = None,
+        channels_last: bool = False,
     ):
         super().__init__()
         self.save_hyperparameters()
         self.model = model_from_config(model)
+        self.channels_last = channels_last
+        if channels_last:  # faster convolutions on CPU (oneDNN) and GPU alike
+            self.model.to(memory_format=torch.channels_last)
         self.optimizer_cfg = {"lr": 5e-5, "weight_decay": 0.01, **(optimizer or {})}
         self.scheduler_cfg = scheduler or {"name": "constant"}
         metrics = metrics or {}
@@ -50,7 +54,10 @@ class GroundingTask(L.LightningModule):
 
     # -- steps -----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Any]):
-        return self.model(batch["image"], batch["tokens"], batch.get("depth"))
+        image = batch["image"]
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        return self.model(image, batch["tokens"], batch.get("depth"))
 
     def training_step(self, batch, batch_idx):
         out = self(batch)

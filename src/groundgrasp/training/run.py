@@ -94,6 +94,7 @@ def build_module(cfg: DictConfig) -> GroundingTask:
         optimizer=OmegaConf.to_container(cfg.task.optimizer, resolve=True),
         scheduler=OmegaConf.to_container(cfg.task.scheduler, resolve=True),
         metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True),
+        channels_last=bool(cfg.get("channels_last", False)),
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import torch
@@ -13,7 +14,9 @@ def build_scheduler(opt: torch.optim.Optimizer, cfg: dict[str, Any], total_steps
 
     - multistep: x gamma at each epoch in `milestones` (ETOG: x0.1 at epoch 30)
     - poly: (1 - step/total) ** power, stepped per batch (ETRG: power 0.9)
-    - cosine: linear warm-up for `warmup_steps`, then cosine to zero, per batch
+    - cosine: linear warm-up for `warmup_steps`, then cosine to zero, per batch; with
+      `time_budget_s` the cosine runs over wall-clock time instead of steps (for runs bounded by
+      `trainer.max_time`; not bit-reproducible, since progress depends on the machine's speed)
     """
     cfg = dict(cfg)
     name = cfg.pop("name", "constant")
@@ -28,11 +31,20 @@ def build_scheduler(opt: torch.optim.Optimizer, cfg: dict[str, Any], total_steps
         return {"scheduler": sched, "interval": "step"}
     if name == "cosine":
         warm = int(cfg.get("warmup_steps", 0))
+        budget = cfg.get("time_budget_s")
+        start: list[float] = []
+
+        def progress(s: int) -> float:
+            if budget:
+                if not start:
+                    start.append(time.monotonic())
+                return min(1.0, (time.monotonic() - start[0]) / float(budget))
+            return min(1.0, (s - warm) / max(1, total_steps - warm))
 
         def factor(s: int) -> float:
             if s < warm:
                 return (s + 1) / warm
-            return 0.5 * (1 + math.cos(math.pi * min(1.0, (s - warm) / max(1, total_steps - warm))))
+            return 0.5 * (1 + math.cos(math.pi * progress(s)))
 
         return {"scheduler": torch.optim.lr_scheduler.LambdaLR(opt, factor), "interval": "step"}
     raise ValueError(f"task.scheduler.name must be constant, multistep, poly or cosine, got {name!r}")

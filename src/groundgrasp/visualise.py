@@ -1,0 +1,91 @@
+"""Pictures of predictions: ground truth vs predicted mask with the sentence, and f_c's attention.
+
+The attention map is the paper's Fig. 3: f_c summed over channels, squashed by a sigmoid and
+upsampled to the image, as the release draws it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .data.letterbox import CLIP_MEAN, CLIP_STD
+
+
+def denormalise(image: torch.Tensor) -> np.ndarray:
+    """(3, H, W) CLIP-normalised -> (H, W, 3) uint8 RGB."""
+    img = image.detach().float().cpu().numpy().transpose(1, 2, 0) * CLIP_STD + CLIP_MEAN
+    return (img.clip(0, 1) * 255).astype(np.uint8)
+
+
+def overlay(rgb: np.ndarray, mask: np.ndarray, colour=(0, 255, 0), alpha: float = 0.5) -> np.ndarray:
+    out = rgb.copy()
+    m = mask.astype(bool)
+    out[m] = (out[m] * (1 - alpha) + np.array(colour) * alpha).astype(np.uint8)
+    contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, tuple(int(c) for c in colour), 1)
+    return out
+
+
+def attention_map(fc: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
+    """f_c (C, h, w) -> (H, W) uint8 heat map in [0, 255]."""
+    a = torch.sigmoid(F.interpolate(fc.detach().float().sum(0)[None, None], size=size, mode="bilinear", align_corners=True))[0, 0]
+    a = (a - a.min()) / (a.max() - a.min() + 1e-8)
+    return (a.cpu().numpy() * 255).astype(np.uint8)
+
+
+def segmentation_panel(image, gt_mask, prob, fc, sentence: str, threshold: float = 0.35) -> np.ndarray:
+    """One RGB picture: [ground truth | prediction | f_c attention], the sentence above."""
+    rgb = denormalise(image)
+    h, w = rgb.shape[:2]
+    gt = overlay(rgb, gt_mask.detach().cpu().numpy() > 0.5, (0, 200, 0))
+    pred = overlay(rgb, prob.detach().float().cpu().numpy() > threshold, (230, 40, 40))
+    heat = cv2.cvtColor(cv2.applyColorMap(attention_map(fc, (h, w)), cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+    heat = cv2.addWeighted(rgb, 0.4, heat, 0.6, 0)
+    body = np.concatenate([gt, pred, heat], axis=1)
+    header = np.full((28, body.shape[1], 3), 255, np.uint8)
+    cv2.putText(header, sentence[:80], (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, label in enumerate(("ground truth", "prediction", "f_c attention")):
+        cv2.putText(body, label, (i * w + 4, h - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.concatenate([header, body], axis=0)
+
+
+class ValidationPictures(L.Callback):
+    """Saves a few validation pictures per epoch under <run>/pictures and hands them to the logger."""
+
+    def __init__(self, samples: int = 4, dirname: str = "pictures"):
+        self.samples = samples
+        self.dirname = dirname
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+        if self.samples <= 0 or batch_idx != 0 or trainer.sanity_checking or not trainer.is_global_zero:
+            return
+        out_dir = Path(trainer.default_root_dir) / self.dirname
+        out_dir.mkdir(parents=True, exist_ok=True)
+        threshold = pl_module.val_metrics.threshold
+        probs = torch.sigmoid(outputs.logits.float())[:, 0]
+        pictures, captions = [], []
+        for i in range(min(self.samples, probs.shape[0])):
+            pic = segmentation_panel(batch["image"][i], batch["mask"][i, 0], probs[i], outputs.fc[i], batch["sentence"][i], threshold)
+            path = out_dir / f"epoch{trainer.current_epoch:03d}_sample{i}.png"
+            cv2.imwrite(str(path), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+            pictures.append(pic)
+            captions.append(batch["sentence"][i])
+        log_pictures(trainer, "val/pictures", pictures, captions)
+
+
+def log_pictures(trainer, key: str, pictures: list[np.ndarray], captions: list[str]) -> None:
+    """Send pictures to whichever loggers can take them (CSV keeps the PNG files only)."""
+    from lightning.pytorch.loggers import TensorBoardLogger, WandbLogger
+
+    for logger in trainer.loggers:
+        if isinstance(logger, WandbLogger):
+            logger.log_image(key=key, images=pictures, caption=captions, step=trainer.global_step)
+        elif isinstance(logger, TensorBoardLogger):
+            for i, pic in enumerate(pictures):
+                logger.experiment.add_image(f"{key}/{i}", pic, trainer.global_step, dataformats="HWC")

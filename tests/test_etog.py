@@ -1,0 +1,46 @@
+"""ETOG learns: an overfit run on a few synthetic samples, and the random-object baseline."""
+
+import torch
+
+from groundgrasp.baselines import random_object_miou
+from groundgrasp.data.refer import ReferDataset, collate
+from groundgrasp.metrics import ReferringSegmentationMetrics
+from groundgrasp.training.module import GroundingTask
+
+
+def test_overfit_a_few_synthetic_samples(synthetic_root):
+    torch.manual_seed(0)
+    ds = ReferDataset(synthetic_root, "synthetic_res", "unc", "val", synthetic_root / "images" / "train2014",
+                      image_size=128, context_length=17, allowed_splits=("val",))
+    batch = collate([ds[i] for i in range(4)])
+    task = GroundingTask(model={"task": "res", "backbone": {"name": "tiny", "weights": None, "image_size": 128, "context_length": 17},
+                                "dim": 64, "decoder_ffn_dim": 64})
+    opt = torch.optim.AdamW([p for p in task.parameters() if p.requires_grad], lr=2e-3)
+
+    def score():
+        task.eval()
+        with torch.no_grad():
+            probs = torch.sigmoid(task(batch).logits)[:, 0]
+        m = ReferringSegmentationMetrics()
+        m.update(probs, batch["mask"][:, 0])
+        return m.compute()["mIoU"].item()
+
+    iou_before = score()
+    losses = []
+    task.train()
+    for _ in range(40):
+        loss = task.model.loss(task(batch), batch["mask"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    iou_after = score()
+    assert losses[-1] < 0.5 * losses[0], losses
+    chance = batch["mask"].mean().item()  # IoU of predicting everything is about the foreground share
+    assert iou_after > 0.5 and iou_after > 5 * max(iou_before, chance), (iou_before, iou_after, chance)
+
+
+def test_random_object_baseline_is_well_below_one(synthetic_root):
+    ds = ReferDataset(synthetic_root, "synthetic_res", "unc", "val", synthetic_root / "images" / "train2014", allowed_splits=("val",))
+    miou = random_object_miou(ds)
+    assert 0.05 < miou < 0.5
