@@ -41,5 +41,5 @@ def tiny_train_overrides(synthetic_root: Path, tmp: Path) -> list[str]:
         "backbone=tiny", "backbone.image_size=128", "task.model.dim=64", "task.model.decoder_ffn_dim=64",
         f"data.root={synthetic_root}", "data.batch_size=4", "data.eval_batch_size=8", "logger=none",
         "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=2",
-        "trainer.limit_test_batches=1", f"paths.log_dir={tmp}", "task.visualise.samples=0",
+        "trainer.limit_test_batches=1", f"paths.log_dir={tmp}", "task.visualise.samples=2",
     ]

@@ -120,3 +120,11 @@ def test_every_expression_singles_out_one_object():
             assert [o.index for o in scene if pred(o)] == [target.index], text
     # identical twins in one cell cannot be told apart by category, colour or cell
     assert not [t for t, k in unique_expressions(scene[0], scene) if k in ("category", "colour")]
+
+
+def test_cached_synthetic_data_with_other_settings_is_refused(synthetic_root):
+    from groundgrasp.data.synthetic_res import check_cached_settings
+
+    check_cached_settings(synthetic_root, scenes=24, seed=0)  # as made: fine
+    with pytest.raises(RuntimeError, match="generated with scenes=24 \\(asked 50\\)"):
+        check_cached_settings(synthetic_root, scenes=50, seed=0)

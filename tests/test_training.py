@@ -150,3 +150,44 @@ def test_train_cfg_job_composes_for_rgs_r101():
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "name: r101" in r.stdout and "context_length: 20" in r.stdout
+
+
+def test_validation_pictures_are_saved(trained_run):
+    _, _, objects = trained_run
+    pics = sorted((objects["output_dir"] / "pictures").glob("*.png"))
+    assert len(pics) == 2
+    import cv2
+
+    img = cv2.imread(str(pics[0]))
+    assert img.shape[1] == 3 * 128 and img.shape[0] == 128 + 28  # three panels and the sentence strip
+
+
+@pytest.mark.parametrize("logger", ["tensorboard", "wandb"])
+def test_bf16_training_with_other_loggers(logger, synthetic_root, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    over = tiny_train_overrides(synthetic_root, tmp_path) + [f"logger={logger}", "trainer.precision=bf16-mixed",
+                                                           "test_after_training=false", "trainer.limit_train_batches=1",
+                                                           "trainer.limit_val_batches=1"]
+    metrics, objects = train(compose(over, output_dir=tmp_path / "out"))
+    assert torch.isfinite(torch.tensor(metrics["train/loss"]))
+    assert (tmp_path / "out" / logger).exists() or any((tmp_path / "out").rglob("*wandb*"))
+
+
+def test_atomic_checkpoint_save_keeps_the_old_file_when_a_save_dies(tmp_path, monkeypatch):
+    from groundgrasp.checkpoint import atomic_checkpoint_io
+
+    io = atomic_checkpoint_io()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"a": torch.ones(3)}, path)
+
+    def dying_save(obj, f, *a, **k):
+        open(f, "wb").write(b"half a checkpoint")
+        raise KeyboardInterrupt  # as if killed mid-write
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        io.save_checkpoint({"a": torch.zeros(3)}, path)
+    monkeypatch.undo()
+    assert torch.equal(torch.load(path)["a"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["last.ckpt"]

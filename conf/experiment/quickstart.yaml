@@ -1,7 +1,7 @@
 # @package _global_
 # ETOG on the bundled synthetic tabletop data, on a 2-core CPU in about 10 minutes:
 #   python src/train.py experiment=quickstart
-# Chosen to fit the budget: a small random-weight CLIP (backbone=tiny) at 224 px, a 64-wide
+# Chosen to fit the budget: a small random-weight CLIP (backbone=tiny) at 192 px, a 64-wide
 # decoder, no dropout (attention dropout doubles a CPU step and a 7-minute run does not overfit),
 # bf16 autocast, channels-last, a cosine schedule over a wall-clock budget.
 defaults:
@@ -11,7 +11,7 @@ defaults:
 
 threads: 2
 backbone:
-  image_size: 224
+  image_size: 192
   adapter_dropout: 0.0
 task:
   model:
@@ -23,14 +23,15 @@ task:
   scheduler:
     name: cosine
     warmup_steps: 50
-    time_budget_s: 420
+    time_budget_s: 440
 data:
   batch_size: 16
   eval_batch_size: 32
   synthetic:
-    scenes: 600
+    scenes: 800
 trainer:
   max_epochs: 12
-  max_time: "00:00:07:00"
+  max_time: "00:00:07:20"
+  limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
   precision: bf16-mixed
 channels_last: true

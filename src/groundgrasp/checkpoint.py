@@ -76,3 +76,26 @@ def validate_checkpoint_file(path: str | Path, expected: BackboneIdentity) -> di
     if any(k.removeprefix(CHECKPOINT_BACKBONE_PREFIX) not in persisted for k in leaked):
         raise CheckpointError(f"{path} holds frozen backbone tensors it should not: {leaked[:3]}")
     return ckpt
+
+
+def atomic_checkpoint_io():
+    """A Lightning CheckpointIO that writes to a temporary file and renames it into place, so that
+    a run killed while saving never leaves a truncated `last.ckpt` behind."""
+    import os
+
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    class AtomicCheckpointIO(TorchCheckpointIO):
+        def save_checkpoint(self, checkpoint, path, storage_options=None):
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+            try:
+                torch.save(checkpoint, tmp)
+                with open(tmp, "rb+") as f:
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)
+            finally:
+                tmp.unlink(missing_ok=True)
+
+    return AtomicCheckpointIO()

@@ -13,29 +13,33 @@ interrupted generation never leaves a dataset that looks complete.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import pickle
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..sim.catalogue import CATALOGUE
+from ..sim.catalogue import CATALOGUE, cached_mesh_files
 from ..sim.language import Referent, choose_expressions, grid_cell
 from ..sim.scene import Camera, TabletopWorld
 
 MIN_VISIBLE_PIXELS = 60
 GENERATION_RECORD = "generation.json"  # the settings a cached dataset was made with
+GENERATOR_VERSION = 3  # bump when scenes, camera or templates change, so that old caches are refused
 
 
 def check_cached_settings(root: Path, **settings) -> None:
     """Refuse a cached synthetic dataset made with other settings instead of silently using it."""
     record = Path(root) / GENERATION_RECORD
     if not record.is_file():
-        return
+        raise RuntimeError(f"{root} holds a synthetic dataset without {GENERATION_RECORD}; delete the folder to regenerate it")
     made = json.loads(record.read_text())
+    settings = {"generator_version": GENERATOR_VERSION, **settings}
     differ = {k: (made.get(k), v) for k, v in settings.items() if k in made and made[k] != v}
     if differ:
         details = ", ".join(f"{k}={old} (asked {new})" for k, (old, new) in differ.items())
@@ -53,6 +57,64 @@ def scene_split(index: int, n: int) -> str:
     return "train" if frac < 0.7 else "val" if frac < 0.8 else "test"
 
 
+@dataclass
+class _SceneJob:
+    index: int
+    seed: int
+    split: str
+    width: int
+    height: int
+    min_objects: int
+    max_objects: int
+    sentences_per_ref: int
+    image_dir: str
+
+
+_WORLD: TabletopWorld | None = None  # one physics world per worker process, reused across scenes
+
+
+def _render_scene(job: _SceneJob) -> dict | None:
+    """Build, render and describe one scene; its image goes straight to disk.
+
+    Every scene draws from its own generator seeded by (seed, index), so the dataset is the same
+    whatever the number of worker processes.
+    """
+    global _WORLD
+    if _WORLD is None:
+        _WORLD = TabletopWorld()
+    _WORLD.reset()
+    rng = np.random.default_rng([job.seed, job.index])
+    n_obj = int(rng.integers(job.min_objects, job.max_objects + 1))
+    cam = Camera(job.width, job.height)
+    for _attempt in range(10):
+        objects = _WORLD.new_scene(rng, n_obj)
+        rgb, _depth, seg = _WORLD.render(cam)
+        masks = [(seg == o.body) for o in objects]
+        if all(m.sum() >= MIN_VISIBLE_PIXELS for m in masks):
+            break
+    else:
+        return None  # persistently occluded objects: skip the scene
+    image_id = job.index + 1
+    file_name = f"COCO_train2014_{image_id:012d}.jpg"
+    cv2.imwrite(str(Path(job.image_dir) / file_name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    referents = []
+    for i, (o, m) in enumerate(zip(objects, masks)):
+        ys, xs = np.nonzero(m)
+        cx, cy = float(xs.mean()), float(ys.mean())
+        referents.append(Referent(i, o.item.name, o.colour, o.item.shape, (cx, cy), grid_cell(cx, cy, job.width, job.height)))
+    objs = []
+    for o, m, r in zip(objects, masks, referents):
+        polys = mask_to_polygons(m)
+        if not polys:
+            continue
+        ys, xs = np.nonzero(m)
+        bbox = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
+        split = job.split if job.split != "test" else ("testA" if o.item.group == "ycb" else "testB")
+        objs.append({"name": o.item.name, "polygons": polys, "area": float(m.sum()), "bbox": bbox, "split": split,
+                     "expressions": choose_expressions(r, referents, rng, job.sentences_per_ref)})
+    return {"image_id": image_id, "file_name": file_name, "objects": objs}
+
+
 def generate_synthetic_refer(
     root: str | Path,
     dataset: str = "synthetic_res",
@@ -63,8 +125,10 @@ def generate_synthetic_refer(
     min_objects: int = 4,
     max_objects: int = 7,
     sentences_per_ref: int = 3,
+    workers: int = 2,
     progress: bool = True,
 ) -> Path:
+    """Generate (or find cached) the dataset under `root`; `workers` processes render scenes."""
     root = Path(root)
     if (root / dataset / "refs(unc).p").is_file():
         return root
@@ -72,65 +136,47 @@ def generate_synthetic_refer(
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "images" / "train2014").mkdir(parents=True)
     (tmp / dataset).mkdir(parents=True)
-    rng = np.random.default_rng(seed)
-    world = TabletopWorld(seed=seed)
-    cam = Camera(width, height)
+    # Splits by scene: a fixed permutation so that every split sees a mix of scene sizes.
+    order = np.random.default_rng(seed).permutation(scenes)
+    jobs = [_SceneJob(k, seed, scene_split(int(order[k]), scenes), width, height, min_objects, max_objects,
+                      sentences_per_ref, str(tmp / "images" / "train2014")) for k in range(scenes)]
     categories = [{"id": i + 1, "name": it.name, "supercategory": it.group} for i, it in enumerate(CATALOGUE)]
     cat_id = {it.name: i + 1 for i, it in enumerate(CATALOGUE)}
+    for item in CATALOGUE:  # simplify and cache meshes once, before workers race for them
+        if item.ycb_id:
+            cached_mesh_files(item)
     images, annotations, refs = [], [], []
     ann_id = ref_id = sent_id = 0
-    # The test scenes are split into testA/testB by the target's group; give each scene order a
-    # fixed permutation so that every split sees a mix of scene sizes.
-    order = rng.permutation(scenes)
-    try:
-        for k in tqdm(range(scenes), desc=f"synthetic {dataset}", disable=not progress):
-            split = scene_split(int(order[k]), scenes)
-            n_obj = int(rng.integers(min_objects, max_objects + 1))
-            for _attempt in range(10):
-                objects = world.new_scene(rng, n_obj)
-                rgb, _depth, seg = world.render(cam)
-                masks = [(seg == o.body) for o in objects]
-                if all(m.sum() >= MIN_VISIBLE_PIXELS for m in masks):
-                    break
-            else:
-                continue  # persistently occluded objects: skip the scene
-            image_id = k + 1
-            file_name = f"COCO_train2014_{image_id:012d}.jpg"
-            cv2.imwrite(str(tmp / "images" / "train2014" / file_name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
-            images.append({"id": image_id, "file_name": file_name, "height": height, "width": width})
-            referents = []
-            for i, (o, m) in enumerate(zip(objects, masks)):
-                ys, xs = np.nonzero(m)
-                cx, cy = float(xs.mean()), float(ys.mean())
-                referents.append(Referent(i, o.item.name, o.colour, o.item.shape, (cx, cy), grid_cell(cx, cy, width, height)))
-            for o, m, r in zip(objects, masks, referents):
-                polys = mask_to_polygons(m)
-                if not polys:
-                    continue
-                ann_id += 1
-                ys, xs = np.nonzero(m)
-                bbox = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
-                annotations.append({"id": ann_id, "image_id": image_id, "category_id": cat_id[o.item.name], "segmentation": polys,
-                                    "area": float(m.sum()), "bbox": bbox, "iscrowd": 0})
-                exprs = choose_expressions(r, referents, rng, sentences_per_ref)
-                if not exprs:
-                    continue
-                ref_split = split if split != "test" else ("testA" if o.item.group == "ycb" else "testB")
-                sentences = []
-                for text, kind in exprs:
-                    sent_id += 1
-                    sentences.append({"sent": text, "raw": text, "tokens": text.split(), "sent_id": sent_id, "kind": kind})
-                ref_id += 1
-                refs.append({"ref_id": ref_id, "ann_id": ann_id, "image_id": image_id, "split": ref_split,
-                             "category_id": cat_id[o.item.name], "file_name": file_name, "sentences": sentences,
-                             "sent_ids": [s["sent_id"] for s in sentences]})
-    finally:
-        world.close()
+    bar = dict(total=scenes, desc=f"synthetic {dataset}", disable=not progress)
+    if workers > 1:
+        ctx = mp.get_context("spawn")  # pybullet clients do not survive a fork
+        with ctx.Pool(workers) as pool:
+            results = list(tqdm(pool.imap(_render_scene, jobs, chunksize=4), **bar))
+    else:
+        results = [_render_scene(j) for j in tqdm(jobs, **bar)]
+    for scene in results:  # ids are assigned in scene order: deterministic for a seed
+        if scene is None:
+            continue
+        images.append({"id": scene["image_id"], "file_name": scene["file_name"], "height": height, "width": width})
+        for obj in scene["objects"]:
+            ann_id += 1
+            annotations.append({"id": ann_id, "image_id": scene["image_id"], "category_id": cat_id[obj["name"]],
+                                "segmentation": obj["polygons"], "area": obj["area"], "bbox": obj["bbox"], "iscrowd": 0})
+            if not obj["expressions"]:
+                continue
+            sentences = []
+            for text, kind in obj["expressions"]:
+                sent_id += 1
+                sentences.append({"sent": text, "raw": text, "tokens": text.split(), "sent_id": sent_id, "kind": kind})
+            ref_id += 1
+            refs.append({"ref_id": ref_id, "ann_id": ann_id, "image_id": scene["image_id"], "split": obj["split"],
+                         "category_id": cat_id[obj["name"]], "file_name": scene["file_name"], "sentences": sentences,
+                         "sent_ids": [s["sent_id"] for s in sentences]})
     with open(tmp / dataset / "instances.json", "w") as f:
         json.dump({"images": images, "annotations": annotations, "categories": categories}, f)
     with open(tmp / dataset / "refs(unc).p", "wb") as f:
         pickle.dump(refs, f)
-    settings = {"scenes": scenes, "seed": seed, "width": width, "height": height, "min_objects": min_objects,
+    settings = {"generator_version": GENERATOR_VERSION, "scenes": scenes, "seed": seed, "width": width, "height": height, "min_objects": min_objects,
                 "max_objects": max_objects, "sentences_per_ref": sentences_per_ref}
     (tmp / GENERATION_RECORD).write_text(json.dumps(settings, indent=2))
     if root.exists():  # another process finished first, or an older partial folder: keep the complete one
@@ -151,8 +197,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
-    out = generate_synthetic_refer(a.root, scenes=a.scenes, seed=a.seed, width=a.width, height=a.height)
+    out = generate_synthetic_refer(a.root, scenes=a.scenes, seed=a.seed, width=a.width, height=a.height, workers=a.workers)
     print(f"synthetic RES dataset in {out}")
 
 

@@ -29,7 +29,7 @@ class Camera:
     width: int = 320
     height: int = 240
     fov: float = 50.0
-    eye: tuple[float, float, float] = (0.0, -0.42, 0.55)  # angled, looking at the table centre
+    eye: tuple[float, float, float] = (0.0, -0.29, 0.40)  # angled, the workspace filling the view
     target: tuple[float, float, float] = (0.0, 0.0, 0.0)
     near: float = 0.05
     far: float = 2.0
@@ -38,11 +38,17 @@ class Camera:
 class TabletopWorld:
     """A table and a set of objects; `new_scene` resamples until the scene is sane."""
 
-    def __init__(self, workspace: tuple[float, float] = (0.36, 0.26), seed: int = 0):
+    def __init__(self, workspace: tuple[float, float] = (0.36, 0.26)):
         self.client = p.connect(p.DIRECT)
+        self.workspace = workspace
+        self.reset()
+
+    def reset(self) -> None:
+        """A fresh world: the outcome of a scene then depends on its own seed only, not on the
+        scenes simulated before it (body ids and solver history)."""
+        p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
         p.setPhysicsEngineParameter(numSolverIterations=20, physicsClientId=self.client)
-        self.workspace = workspace
         table_col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01], physicsClientId=self.client)
         table_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[TABLE_HALF, TABLE_HALF, 0.01], rgbaColor=[0.62, 0.55, 0.47, 1], physicsClientId=self.client)
         self.table = p.createMultiBody(0, table_col, table_vis, basePosition=[0, 0, -0.01], physicsClientId=self.client)

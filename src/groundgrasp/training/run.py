@@ -19,7 +19,7 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..checkpoint import CheckpointError, validate_checkpoint_file
+from ..checkpoint import CheckpointError, atomic_checkpoint_io, validate_checkpoint_file
 from .module import GroundingTask
 
 log = logging.getLogger(__name__)
@@ -134,7 +134,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     loggers = _loggers(cfg)
     callbacks = [c for c in _callbacks(cfg) if loggers or not isinstance(c, L.pytorch.callbacks.LearningRateMonitor)]
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False,
-                                                 default_root_dir=str(out))
+                                                 default_root_dir=str(out), plugins=[atomic_checkpoint_io()])
     trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     metrics = _metrics_to_floats(trainer.callback_metrics)
     if cfg.get("test_after_training", True):
