@@ -11,7 +11,7 @@ defaults:
 
 threads: 2
 backbone:
-  image_size: 192
+  image_size: 224
   adapter_dropout: 0.0
 task:
   model:
@@ -22,10 +22,10 @@ task:
     lr: 1.0e-3
   scheduler:
     name: cosine
-    warmup_steps: 50
+    warmup_steps: 100
     time_budget_s: 440
 data:
-  batch_size: 16
+  batch_size: 8
   eval_batch_size: 32
   synthetic:
     scenes: 800
