@@ -39,7 +39,7 @@ def synthetic_root(tmp_path_factory) -> Path:
 def tiny_train_overrides(synthetic_root: Path, tmp: Path) -> list[str]:
     return [
         "backbone=tiny", "backbone.image_size=128", "task.model.dim=64", "task.model.decoder_ffn_dim=64",
-        f"data.root={synthetic_root}", "data.batch_size=4", "data.eval_batch_size=8", "logger=none",
+        f"data.root={synthetic_root}", "data.synthetic.scenes=24", "data.batch_size=4", "data.eval_batch_size=8", "logger=none",
         "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=2",
         "trainer.limit_test_batches=1", f"paths.log_dir={tmp}", "task.visualise.samples=2",
     ]

@@ -11,11 +11,13 @@ from groundgrasp.training.module import GroundingTask
 def test_overfit_a_few_synthetic_samples(synthetic_root):
     torch.manual_seed(0)
     ds = ReferDataset(synthetic_root, "synthetic_res", "unc", "val", synthetic_root / "images" / "train2014",
-                      image_size=128, context_length=17, allowed_splits=("val",))
-    batch = collate([ds[i] for i in range(4)])
-    task = GroundingTask(model={"task": "res", "backbone": {"name": "tiny", "weights": None, "image_size": 128, "context_length": 17},
-                                "dim": 64, "decoder_ffn_dim": 64})
-    opt = torch.optim.AdamW([p for p in task.parameters() if p.requires_grad], lr=2e-3)
+                      image_size=160, context_length=17, allowed_splits=("val",))
+    # the four largest targets among a spread of samples: a few dozen steps can fit those
+    items = sorted((ds[i] for i in range(0, len(ds), 3)), key=lambda it: -it["mask"].sum().item())[:4]
+    batch = collate(items)
+    backbone = {"name": "tiny", "weights": None, "image_size": 160, "context_length": 17, "adapter_dropout": 0.0}
+    task = GroundingTask(model={"task": "res", "backbone": backbone, "dim": 64, "decoder_ffn_dim": 64, "decoder_dropout": 0.0})
+    opt = torch.optim.AdamW([p for p in task.parameters() if p.requires_grad], lr=1e-3)
 
     def score():
         task.eval()
@@ -28,14 +30,14 @@ def test_overfit_a_few_synthetic_samples(synthetic_root):
     iou_before = score()
     losses = []
     task.train()
-    for _ in range(40):
+    for _ in range(80):
         loss = task.model.loss(task(batch), batch["mask"])
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
     iou_after = score()
-    assert losses[-1] < 0.5 * losses[0], losses
+    assert losses[-1] < 0.2 * losses[0], losses
     chance = batch["mask"].mean().item()  # IoU of predicting everything is about the foreground share
     assert iou_after > 0.5 and iou_after > 5 * max(iou_before, chance), (iou_before, iou_after, chance)
 

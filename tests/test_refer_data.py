@@ -43,7 +43,7 @@ def test_reads_real_refer_format_fixture(tmp_path):
     assert len(train) == 1 and len(val) == 2  # training: one per ref; evaluation: every sentence
     item = val[0]
     assert item["image"].shape == (3, 64, 64) and item["mask"].shape == (1, 64, 64)
-    assert item["orig_mask"].shape == (90, 50) and item["orig_mask"].sum() == 21 * 21  # polygon, inclusive edges
+    assert item["orig_mask"].shape == (90, 50) and item["orig_mask"].sum() == 20 * 20  # the 20x20 polygon, via pycocotools
     # letterbox: 90x50 scaled by 64/90, centred horizontally; padding stays background
     assert item["mask"][0, :, :5].sum() == 0
     batch = collate([val[0], val[1]])

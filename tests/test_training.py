@@ -117,7 +117,7 @@ def test_eval_entry_evaluates_every_split(trained_run, synthetic_root, tmp_path)
     cfg, _, objects = trained_run
     last = objects["output_dir"] / "checkpoints" / "last.ckpt"
     ecfg = compose(tiny_train_overrides(synthetic_root, tmp_path)[:1] + [
-        f"data.root={synthetic_root}", f"ckpt_path={last}", "trainer.limit_test_batches=1", "backbone.image_size=128",
+        f"data.root={synthetic_root}", "data.synthetic.scenes=24", f"ckpt_path={last}", "trainer.limit_test_batches=1", "backbone.image_size=128",
         "task.model.dim=64", "task.model.decoder_ffn_dim=64"], config_name="eval", output_dir=tmp_path / "eval")
     results, _ = evaluate(ecfg)
     assert set(results) == {"val", "testA", "testB"}

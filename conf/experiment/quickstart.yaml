@@ -1,7 +1,7 @@
 # @package _global_
 # ETOG on the bundled synthetic tabletop data, on a 2-core CPU in about 10 minutes:
 #   python src/train.py experiment=quickstart
-# Chosen to fit the budget: a small random-weight CLIP (backbone=tiny) at 192 px, a 64-wide
+# Chosen to fit the budget: a small random-weight CLIP (backbone=tiny) at 224 px, a 64-wide
 # decoder, no dropout (attention dropout doubles a CPU step and a 7-minute run does not overfit),
 # bf16 autocast, channels-last, a cosine schedule over a wall-clock budget.
 defaults:

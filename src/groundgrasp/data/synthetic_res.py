@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 import pickle
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -115,6 +116,11 @@ def _render_scene(job: _SceneJob) -> dict | None:
     return {"image_id": image_id, "file_name": file_name, "objects": objs}
 
 
+def _spawn_can_import_main() -> bool:
+    main_file = getattr(sys.modules.get("__main__"), "__file__", None)
+    return main_file is None or os.path.exists(main_file)
+
+
 def generate_synthetic_refer(
     root: str | Path,
     dataset: str = "synthetic_res",
@@ -148,6 +154,8 @@ def generate_synthetic_refer(
     images, annotations, refs = [], [], []
     ann_id = ref_id = sent_id = 0
     bar = dict(total=scenes, desc=f"synthetic {dataset}", disable=not progress)
+    if workers > 1 and not _spawn_can_import_main():
+        workers = 1  # e.g. code piped to `python -`: spawned workers could not start, the pool would hang
     if workers > 1:
         ctx = mp.get_context("spawn")  # pybullet clients do not survive a fork
         with ctx.Pool(workers) as pool:
