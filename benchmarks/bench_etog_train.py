@@ -123,20 +123,23 @@ def worker(args) -> dict:
             times.append(time.perf_counter() - t0)
     train_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     model.eval()
-    eval_times = []
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        for i in range(args.warmup + args.steps):
-            t0 = time.perf_counter()
-            infer(img, tok)
-            if i >= args.warmup:
-                eval_times.append(time.perf_counter() - t0)
+    eval_times, eval_error = [], None
+    try:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            for i in range(args.warmup + args.steps):
+                t0 = time.perf_counter()
+                infer(img, tok)
+                if i >= args.warmup:
+                    eval_times.append(time.perf_counter() - t0)
+    except Exception as e:  # the release's eval forward cannot run under bf16 (it calls .numpy() on a bf16 map)
+        eval_error = f"{type(e).__name__}: {e}"
     train_med = statistics.median(times)
-    eval_med = statistics.median(eval_times)
+    eval_med = statistics.median(eval_times) if eval_times else float("nan")
     return {
         "impl": args.impl, "mode": args.mode, "target": args.target, "backbone": args.backbone,
         "train_step_s": times, "train_step_median_s": train_med, "train_samples_per_s": args.batch / train_med,
         "eval_step_s": eval_times, "eval_step_median_s": eval_med, "eval_samples_per_s": args.batch / eval_med,
-        "peak_rss_mb": train_rss, "final_loss": float(loss),
+        "peak_rss_mb": train_rss, "final_loss": float(loss), "eval_error": eval_error,
     }
 
 
