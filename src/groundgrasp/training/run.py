@@ -55,7 +55,11 @@ def _setup_threads(cfg: DictConfig) -> None:
     torch.set_flush_denormal(True)  # cheap insurance against denormal slow-downs on CPU
 
 
-def _output_dir(cfg: DictConfig) -> Path:
+def _prepare_run(cfg: DictConfig) -> Path:
+    """What every run does first: refuse unimplemented tasks, set threads and seeds, make the run folder."""
+    _check_task(cfg)
+    _setup_threads(cfg)
+    L.seed_everything(cfg.seed, workers=True)
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     return out
@@ -119,10 +123,7 @@ def _metrics_to_floats(d: dict[str, Any]) -> dict[str, float]:
 
 def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     """Train (and by default test) the model `cfg` describes. Returns (metrics, objects)."""
-    _check_task(cfg)
-    _setup_threads(cfg)
-    L.seed_everything(cfg.seed, workers=True)
-    out = _output_dir(cfg)
+    out = _prepare_run(cfg)
     datamodule = build_datamodule(cfg)
     module = build_module(cfg)
     if cfg.get("print_summary", True):
@@ -161,17 +162,15 @@ def run_test(trainer: L.Trainer, module: GroundingTask, datamodule, ckpt_path: s
 
 def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     """Evaluate `cfg.ckpt_path` on every test split of `cfg.data`."""
-    _check_task(cfg)
-    _setup_threads(cfg)
-    L.seed_everything(cfg.seed, workers=True)
-    out = _output_dir(cfg)
+    out = _prepare_run(cfg)
     module = build_module(cfg)
     ckpt = validate_checkpoint_file(cfg.ckpt_path, module.model.identity)
     # The model must be rebuilt as it was trained (decoder sizes and all), not as this config says.
     trained = ckpt["groundgrasp"]["model_config"]
     if trained != module.model.config:
         module = GroundingTask(model={**trained, "backbone": {**trained["backbone"], "weights": module.model.config["backbone"]["weights"]}},
-                               metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True))
+                               metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True),
+                               channels_last=module.channels_last)
     datamodule = build_datamodule(cfg)
     if cfg.get("splits"):
         datamodule.test_splits = list(cfg.splits)
