@@ -13,6 +13,7 @@ import json
 import pickle
 import random
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,17 @@ def read_image(path: Path) -> np.ndarray:
         why = "does not exist" if not path.exists() else "is unreadable or not an image"
         raise DatasetError(f"image {path} {why}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+@lru_cache(maxsize=2)
+def _read_annotations(instances: str, refs_file: str, _mtime_a: float, _mtime_b: float):
+    """Read once for all splits of a dataset (RefCOCO's instances.json is large); the mtimes
+    in the key make an edited file be read again. Callers must not modify what it returns."""
+    with open(instances) as f:
+        coco = json.load(f)
+    with open(refs_file, "rb") as f:
+        refs = pickle.load(f)  # the refer toolkit's own format is a pickle
+    return coco, refs
 
 
 def polygons_to_mask(segmentation, h: int, w: int) -> np.ndarray:
@@ -96,10 +108,7 @@ class ReferDataset(Dataset):
                 )
         if not self.image_dir.is_dir():
             raise DatasetError(f"{dataset}: image folder {self.image_dir} does not exist. " + HOW_TO_GET.format(root=self.root, image_dir=self.image_dir))
-        with open(instances) as f:
-            coco = json.load(f)
-        with open(refs_file, "rb") as f:
-            refs = pickle.load(f)  # the refer toolkit's own format is a pickle
+        coco, refs = _read_annotations(str(instances), str(refs_file), instances.stat().st_mtime, refs_file.stat().st_mtime)
         self.images = {im["id"]: im for im in coco["images"]}
         self.anns = {a["id"]: a for a in coco["annotations"]}
         self.categories = {c["id"]: c["name"] for c in coco.get("categories", [])}

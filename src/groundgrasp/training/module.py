@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 from typing import Any
 
 import lightning as L
@@ -13,8 +12,6 @@ from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity
 from ..factory import model_from_config
 from ..metrics import ReferringSegmentationMetrics
 from .schedules import build_scheduler
-
-log = logging.getLogger(__name__)
 
 
 class GroundingTask(L.LightningModule):
