@@ -4,8 +4,8 @@ defaults:
   - _self_
   - paths: default
   - backbone: r50
+  - data: synthetic_res   # before task: a task may choose its own default dataset
   - task: res
-  - data: synthetic_res
   - trainer: cpu
   - logger: none
   - hydra: default

@@ -43,3 +43,23 @@ def tiny_train_overrides(synthetic_root: Path, tmp: Path) -> list[str]:
         "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=2",
         "trainer.limit_test_batches=1", f"paths.log_dir={tmp}", "task.visualise.samples=2",
     ]
+
+
+@pytest.fixture(scope="session")
+def synthetic_ocid_root(tmp_path_factory) -> Path:
+    """A small synthetic OCID-VLG in the released layout, generated once per test session."""
+    from groundgrasp.data.synthetic_ocid import generate_synthetic_ocid_vlg
+
+    root = tmp_path_factory.mktemp("data") / "synthetic_ocid_vlg"
+    generate_synthetic_ocid_vlg(root, scenes=16, seed=0, progress=False)
+    return root
+
+
+def tiny_rgs_overrides(root: Path, tmp: Path) -> list[str]:
+    return [
+        "task=rgs", "data=synthetic_ocid_vlg", "backbone=tiny", "backbone.image_size=128", "task.model.dim=64",
+        "task.model.decoder_ffn_dim=64", "task.model.depth_weights=null", f"data.root={root}", "data.synthetic.scenes=16",
+        "data.batch_size=4", "data.eval_batch_size=8", "logger=none", "trainer.max_epochs=1",
+        "trainer.limit_train_batches=2", "trainer.limit_val_batches=2", "trainer.limit_test_batches=1",
+        f"paths.log_dir={tmp}", "task.visualise.samples=2",
+    ]

@@ -31,7 +31,7 @@ def test_overfit_a_few_synthetic_samples(synthetic_root):
     losses = []
     task.train()
     for _ in range(80):
-        loss = task.model.loss(task(batch), batch["mask"])
+        loss = task.model.loss(task(batch), batch)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -34,7 +34,7 @@ def test_training_step_changes_adapter_only(batchnorm):
     adapter_before = {k: v.clone() for k, v in task.model.backbone.adapter.state_dict().items()}
     opt = torch.optim.AdamW([p for p in task.parameters() if p.requires_grad], lr=1e-3)
     for _ in range(2):
-        loss = task.model.loss(task(random_batch()), random_batch()["mask"])
+        loss = task.model.loss(task(random_batch()), random_batch())
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -137,7 +137,7 @@ def test_every_backbone_with_res_instantiates(backbone, tmp_path):
     assert module.model.identity.arch == backbone
 
 
-@pytest.mark.parametrize("task", ["rgs", "rga"])
+@pytest.mark.parametrize("task", ["rga"])
 def test_unimplemented_tasks_compose_and_fail_clearly(task, tmp_path):
     cfg = compose([f"task={task}", "backbone=tiny", f"paths.log_dir={tmp_path}"], output_dir=tmp_path)
     assert cfg.backbone.context_length == 20
@@ -150,6 +150,7 @@ def test_train_cfg_job_composes_for_rgs_r101():
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "name: r101" in r.stdout and "context_length: 20" in r.stdout
+    assert "OCIDVLGDataModule" in r.stdout  # the task's own default dataset: OCID-VLG
 
 
 def test_validation_pictures_are_saved(trained_run):

@@ -1,11 +1,42 @@
-# Placeholder: task=rgs composes; its model and training arrive with their own issue.
-name: rgs
-context_length: 20
-implemented: false
-model: {}
-optimizer: {name: adamw, lr: 1.0e-4, weight_decay: 0.01}
-scheduler: {name: poly, power: 0.9}
-metrics: {}
-monitor: val/loss
-monitor_mode: min
-visualise: {samples: 0}
+# @package _global_
+# ETRG-A: referring grasp synthesis on OCID-VLG (the release's recipe for RN50/RN101).
+# Its default dataset is the real OCID-VLG; data=synthetic_ocid_vlg for the generated stand-in.
+# (Global package so that it can choose that default; everything it sets is under `task:`.)
+defaults:
+  - override /data: ocid_vlg
+
+task:
+  name: rgs
+  context_length: 20
+  model:
+    depth: true              # false: the paper's "w/o depth" rows (no depth branch, no depth tokens)
+    depth_weights: imagenet  # ResNet-18 init: imagenet (torch hub cache or download; else random, warns), a path, or null
+    dim: 512
+    decoder_layers: 3
+    decoder_heads: 8
+    decoder_ffn_dim: 512
+    decoder_dropout: 0.1
+    dice_weight: 0.1         # mask loss = BCE + 0.1 Dice; grasp maps: smooth-L1, weight 1 each
+  optimizer:
+    name: adamw
+    lr: 1.0e-4
+    weight_decay: 0.01
+  scheduler:
+    name: poly               # polynomial decay per step
+    power: 0.9
+  metrics:
+    threshold: 0.35          # mask foreground: prob > threshold
+    precision_at: [0.5, 0.7, 0.9]
+    jacquard:
+      any_of: 5              # J@Any: any of the top 5 grasps
+      rules: correct         # "release": its geometry (GT height 20, width <= 100, its angle gate, raster IoU)
+      angle_threshold: 30.0
+      iou_threshold: 0.25
+    decode:
+      threshold: 0.4         # quality peaks strictly above this
+      min_distance: 2
+      grasp_height: 20.0
+  monitor: val/J@1
+  monitor_mode: max
+  visualise:
+    samples: 4

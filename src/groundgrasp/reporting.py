@@ -4,9 +4,10 @@ from __future__ import annotations
 
 
 def format_res_table(results: dict[str, dict[str, float]]) -> str:
-    """mIoU per split (the paper's table), then oIoU and Prec@X per split, in percent."""
+    """mIoU (and J@1 / J@Any where grasps were scored) per split, then oIoU and Prec@X, in percent."""
     splits = list(results)
-    cols = ["mIoU", "oIoU"] + sorted({k for r in results.values() for k in r if k.startswith("Prec@")})
+    keys = {k for r in results.values() for k in r}
+    cols = ["mIoU"] + [k for k in ("J@1", "J@Any") if k in keys] + ["oIoU"] + sorted(k for k in keys if k.startswith("Prec@"))
     width = max(8, *(len(s) for s in splits)) + 2
     lines = ["".join(f"{h:>{width}}" for h in ["metric", *splits])]
     for c in cols:

@@ -1,4 +1,5 @@
-"""Pictures of predictions: ground truth vs predicted mask with the sentence, and f_c's attention.
+"""Pictures of predictions: ground truth vs predicted mask with the sentence, and f_c's attention;
+for grasp synthesis, the ground-truth and the top-5 predicted grasp rectangles and the quality map.
 
 The attention map is the paper's Fig. 3: f_c summed over channels, squashed by a sigmoid and
 upsampled to the image, as the release draws it.
@@ -55,6 +56,50 @@ def segmentation_panel(image, gt_mask, prob, fc, sentence: str, threshold: float
     return np.concatenate([header, body], axis=0)
 
 
+def draw_grasps(rgb: np.ndarray, rects, colour=(255, 0, 0), jaw_colour=(0, 0, 255)) -> np.ndarray:
+    """Grasp rectangles drawn as in OCID-VLG's pictures: the jaws (height sides) in `jaw_colour`."""
+    from .grasp import rectangle_corners
+
+    out = rgb.copy()
+    rects = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    for corners in rectangle_corners(rects):
+        p = [tuple(int(round(v)) for v in c) for c in corners]
+        cv2.line(out, p[0], p[3], colour, 1, cv2.LINE_AA)  # p1-p4 and p2-p3 span the opening
+        cv2.line(out, p[1], p[2], colour, 1, cv2.LINE_AA)
+        cv2.line(out, p[0], p[1], jaw_colour, 2, cv2.LINE_AA)  # the jaws
+        cv2.line(out, p[2], p[3], jaw_colour, 2, cv2.LINE_AA)
+    return out
+
+
+def to_letterbox_frame(rects, inverse: np.ndarray) -> np.ndarray:
+    """(M, 5) rectangles in original pixels -> the letterboxed frame the model sees."""
+    rects = np.asarray(rects, dtype=np.float64).reshape(-1, 5).copy()
+    inv = np.asarray(inverse, dtype=np.float64)
+    scale = 1.0 / inv[0, 0]
+    rects[:, 0] = (rects[:, 0] - inv[0, 2]) * scale
+    rects[:, 1] = (rects[:, 1] - inv[1, 2]) * scale
+    rects[:, 3:5] *= scale
+    return rects
+
+
+def grasp_panel(image, gt_mask, gt_rects, prob, pred_rects, quality, sentence: str, threshold: float = 0.35) -> np.ndarray:
+    """[ground truth mask + rectangles | predicted mask + top-5 grasps | quality map], sentence above.
+    Rectangles are (M, 5) in the picture's (letterboxed) pixels."""
+    rgb = denormalise(image)
+    h, w = rgb.shape[:2]
+    gt = draw_grasps(overlay(rgb, gt_mask.detach().cpu().numpy() > 0.5, (0, 200, 0)), gt_rects)
+    pred = overlay(rgb, prob.detach().float().cpu().numpy() > threshold, (230, 40, 40))
+    pred = draw_grasps(pred, pred_rects, colour=(255, 255, 0), jaw_colour=(255, 0, 255))
+    q = (quality.detach().float().cpu().numpy().clip(0, 1) * 255).astype(np.uint8)
+    heat = cv2.addWeighted(rgb, 0.35, cv2.cvtColor(cv2.applyColorMap(q, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB), 0.65, 0)
+    body = np.concatenate([gt, pred, heat], axis=1)
+    header = np.full((28, body.shape[1], 3), 255, np.uint8)
+    cv2.putText(header, sentence[:80], (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for i, label in enumerate(("ground truth", "prediction (top 5)", "grasp quality")):
+        cv2.putText(body, label, (i * w + 4, h - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return np.concatenate([header, body], axis=0)
+
+
 class ValidationPictures(L.Callback):
     """Saves a few validation pictures per epoch under <run>/pictures and hands them to the logger."""
 
@@ -67,11 +112,21 @@ class ValidationPictures(L.Callback):
             return
         out_dir = Path(trainer.default_root_dir) / self.dirname
         out_dir.mkdir(parents=True, exist_ok=True)
-        threshold = pl_module.val_metrics.threshold
+        threshold = pl_module.val_metrics["mask"].threshold
         probs = torch.sigmoid(outputs.logits.float())[:, 0]
+        grasp = getattr(outputs, "grasp", None)
         pictures, captions = [], []
         for i in range(min(self.samples, probs.shape[0])):
-            pic = segmentation_panel(batch["image"][i], batch["mask"][i, 0], probs[i], outputs.fc[i], batch["sentence"][i], threshold)
+            if grasp is not None:
+                inv = batch["inverse_affine"][i].numpy()
+                # decoded on the letterboxed maps: centres are in its pixels already, but the width
+                # map (and the fixed height) are in original pixels
+                preds = np.array([g.as_array() for g in pl_module.decode(grasp[i].float().cpu().numpy(), 5)]).reshape(-1, 5)
+                preds[:, 3:5] /= inv[0, 0]
+                pic = grasp_panel(batch["image"][i], batch["mask"][i, 0], to_letterbox_frame(batch["grasps"][i].numpy(), inv),
+                                  probs[i], preds, grasp[i, 0], batch["sentence"][i], threshold)
+            else:
+                pic = segmentation_panel(batch["image"][i], batch["mask"][i, 0], probs[i], outputs.fc[i], batch["sentence"][i], threshold)
             path = out_dir / f"epoch{trainer.current_epoch:03d}_sample{i}.png"
             cv2.imwrite(str(path), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
             pictures.append(pic)

@@ -13,39 +13,25 @@ interrupted generation never leaves a dataset that looks complete.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
-import os
 import pickle
-import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from ..sim.catalogue import CATALOGUE, cached_mesh_files
 from ..sim.language import Referent, choose_expressions, grid_cell
 from ..sim.scene import Camera, TabletopWorld
+from .generation import check_cached_settings as _check_cached_settings
+from .generation import map_scenes, publish, staging_dir
 
 MIN_VISIBLE_PIXELS = 60
-GENERATION_RECORD = "generation.json"  # the settings a cached dataset was made with
 GENERATOR_VERSION = 3  # bump when scenes, camera or templates change, so that old caches are refused
 
 
 def check_cached_settings(root: Path, **settings) -> None:
-    """Refuse a cached synthetic dataset made with other settings instead of silently using it."""
-    record = Path(root) / GENERATION_RECORD
-    if not record.is_file():
-        raise RuntimeError(f"{root} holds a synthetic dataset without {GENERATION_RECORD}; delete the folder to regenerate it")
-    made = json.loads(record.read_text())
-    settings = {"generator_version": GENERATOR_VERSION, **settings}
-    differ = {k: (made.get(k), v) for k, v in settings.items() if k in made and made[k] != v}
-    if differ:
-        details = ", ".join(f"{k}={old} (asked {new})" for k, (old, new) in differ.items())
-        raise RuntimeError(f"{root} was generated with {details}; delete that folder to regenerate it, "
-                           "or point data.root elsewhere")
+    _check_cached_settings(root, GENERATOR_VERSION, **settings)
 
 
 def mask_to_polygons(mask: np.ndarray) -> list[list[float]]:
@@ -116,11 +102,6 @@ def _render_scene(job: _SceneJob) -> dict | None:
     return {"image_id": image_id, "file_name": file_name, "objects": objs}
 
 
-def _spawn_can_import_main() -> bool:
-    main_file = getattr(sys.modules.get("__main__"), "__file__", None)
-    return main_file is None or os.path.exists(main_file)
-
-
 def generate_synthetic_refer(
     root: str | Path,
     dataset: str = "synthetic_res",
@@ -138,8 +119,7 @@ def generate_synthetic_refer(
     root = Path(root)
     if (root / dataset / "refs(unc).p").is_file():
         return root
-    tmp = root.with_name(root.name + f".tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = staging_dir(root)
     (tmp / "images" / "train2014").mkdir(parents=True)
     (tmp / dataset).mkdir(parents=True)
     # Splits by scene: a fixed permutation so that every split sees a mix of scene sizes.
@@ -153,15 +133,7 @@ def generate_synthetic_refer(
             cached_mesh_files(item)
     images, annotations, refs = [], [], []
     ann_id = ref_id = sent_id = 0
-    bar = dict(total=scenes, desc=f"synthetic {dataset}", disable=not progress)
-    if workers > 1 and not _spawn_can_import_main():
-        workers = 1  # e.g. code piped to `python -`: spawned workers could not start, the pool would hang
-    if workers > 1:
-        ctx = mp.get_context("spawn")  # pybullet clients do not survive a fork
-        with ctx.Pool(workers) as pool:
-            results = list(tqdm(pool.imap(_render_scene, jobs, chunksize=4), **bar))
-    else:
-        results = [_render_scene(j) for j in tqdm(jobs, **bar)]
+    results = map_scenes(_render_scene, jobs, workers, f"synthetic {dataset}", progress)
     for scene in results:  # ids are assigned in scene order: deterministic for a seed
         if scene is None:
             continue
@@ -186,14 +158,7 @@ def generate_synthetic_refer(
         pickle.dump(refs, f)
     settings = {"generator_version": GENERATOR_VERSION, "scenes": scenes, "seed": seed, "width": width, "height": height, "min_objects": min_objects,
                 "max_objects": max_objects, "sentences_per_ref": sentences_per_ref}
-    (tmp / GENERATION_RECORD).write_text(json.dumps(settings, indent=2))
-    if root.exists():  # another process finished first, or an older partial folder: keep the complete one
-        if (root / dataset / "refs(unc).p").is_file():
-            shutil.rmtree(tmp, ignore_errors=True)
-            return root
-        shutil.rmtree(root)
-    os.replace(tmp, root)
-    return root
+    return publish(tmp, root, lambda r: (r / dataset / "refs(unc).p").is_file(), settings)
 
 
 def main() -> None:

@@ -1,3 +1,4 @@
+from .grasping import JacquardIndex
 from .segmentation import ReferringSegmentationMetrics
 
-__all__ = ["ReferringSegmentationMetrics"]
+__all__ = ["JacquardIndex", "ReferringSegmentationMetrics"]

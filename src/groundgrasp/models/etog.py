@@ -46,7 +46,7 @@ class ETOG(GroundingModel):
         shapes = self.backbone.output_shapes()
         self.fusion = PixelSentenceFusion(shapes, dim)
         self.decoder = PixelWordsDecoder(shapes.word_dim, dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout)
-        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_biases=1)
+        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=1)
 
     def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth=None) -> SegmentationOutput:
         feats = self.backbone(image, tokens)
@@ -56,7 +56,8 @@ class ETOG(GroundingModel):
         logits = F.interpolate(logits, size=image.shape[-2:], mode="bilinear", align_corners=True)
         return SegmentationOutput(logits, fc)
 
-    def loss(self, out: SegmentationOutput, mask: torch.Tensor) -> torch.Tensor:
+    def loss(self, out: SegmentationOutput, batch: dict) -> torch.Tensor:
+        mask = batch["mask"]
         logits = out.logits.float()
         loss = F.binary_cross_entropy_with_logits(logits, mask)
         if self.loss_kind == "bce_dice":

@@ -126,35 +126,40 @@ class PixelWordsDecoder(nn.Module):
 
 
 class DynamicKernelProjector(nn.Module):
-    """Visual path to H/4 and a per-sample 3x3 kernel (plus `num_biases` biases) from the sentence.
+    """Visual path to H/4 and a per-sample 3x3 kernel (plus `num_maps` biases) from the sentence.
 
-    With several biases (ETRG-A) the one kernel is shared and each bias gives one output map.
+    With several maps (ETRG-A: mask, quality, width, sin, cos) the last 1x1 conv gives one
+    256-channel group per map, the one sentence kernel is shared by all groups and each map has
+    its own bias, as in the release.
     """
 
-    def __init__(self, sentence_dim: int, dim: int = 512, kernel: int = 3, num_biases: int = 1):
+    def __init__(self, sentence_dim: int, dim: int = 512, kernel: int = 3, num_maps: int = 1):
         super().__init__()
         out = dim // 2
         self.kernel = kernel
-        self.num_biases = num_biases
+        self.num_maps = num_maps
         self.vis = nn.Sequential(
             nn.Upsample(scale_factor=2, mode="bilinear"),
             conv_bn_relu(dim, dim, 3, 1),
             nn.Upsample(scale_factor=2, mode="bilinear"),
             conv_bn_relu(dim, out, 3, 1),
-            nn.Conv2d(out, out, 1),
+            nn.Conv2d(out, out * num_maps, 1),
         )
-        self.txt = nn.Linear(sentence_dim, out * kernel * kernel + num_biases)
+        self.txt = nn.Linear(sentence_dim, out * kernel * kernel + num_maps)
 
     def forward(self, fc: torch.Tensor, sentence: torch.Tensor) -> torch.Tensor:
+        """(B, num_maps, H/4, W/4) logits."""
         x = self.vis(fc)
-        b, c, h, w = x.shape
+        b, cm, h, w = x.shape
+        c = cm // self.num_maps
         params = self.txt(sentence)
-        weight = params[:, : -self.num_biases].reshape(b, 1, c, self.kernel, self.kernel)
-        bias = params[:, -self.num_biases :]
-        # One grouped conv over the batch: sample i is convolved with its own kernel.
-        out = F.conv2d(x.reshape(1, b * c, h, w), weight.reshape(b, c, self.kernel, self.kernel), padding=self.kernel // 2, groups=b)
-        out = out.reshape(b, 1, h, w)
-        return out + bias[:, :, None, None]
+        weight = params[:, : -self.num_maps].reshape(b, c, self.kernel, self.kernel)
+        bias = params[:, -self.num_maps :]
+        # One grouped conv over batch and maps: group (i, m) is sample i's map m with sample i's kernel.
+        x = x.reshape(b, self.num_maps, c, h, w).reshape(1, b * self.num_maps * c, h, w)
+        weight = weight[:, None].expand(b, self.num_maps, c, self.kernel, self.kernel).reshape(b * self.num_maps, c, self.kernel, self.kernel)
+        out = F.conv2d(x, weight, padding=self.kernel // 2, groups=b * self.num_maps)
+        return out.reshape(b, self.num_maps, h, w) + bias[:, :, None, None]
 
 
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, smooth: float = 1e-5) -> torch.Tensor:

@@ -4,14 +4,28 @@ from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import lightning as L
+import numpy as np
 import torch
+from torch import nn
 
 from .. import __version__
 from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity
 from ..factory import model_from_config
-from ..metrics import ReferringSegmentationMetrics
+from ..grasp import decode_grasps
+from ..metrics import JacquardIndex, ReferringSegmentationMetrics
 from .schedules import build_scheduler
+
+
+def unletterbox_maps(maps: torch.Tensor, inverse: torch.Tensor, sizes) -> list[np.ndarray]:
+    """Warp (B, C, S, S) maps back to each image's original (h, w), cubic as the release: (C, h, w) each."""
+    out = []
+    for m, inv, (h, w) in zip(maps.detach().float().cpu().numpy(), inverse.cpu().numpy(), sizes):
+        back = cv2.warpAffine(np.ascontiguousarray(m.transpose(1, 2, 0)), inv.astype(np.float64), (int(w), int(h)),
+                              flags=cv2.INTER_CUBIC, borderValue=0.0)
+        out.append(back.reshape(int(h), int(w), -1).transpose(2, 0, 1))
+    return out
 
 
 class GroundingTask(L.LightningModule):
@@ -39,15 +53,23 @@ class GroundingTask(L.LightningModule):
         self.scheduler_cfg = scheduler or {"name": "constant"}
         metrics = metrics or {}
         self.metrics_cfg = metrics
+        self.decode_cfg = {"threshold": 0.4, "min_distance": 2, "grasp_height": 20.0, **(metrics.get("decode") or {})}
         self.val_metrics = self._make_metrics(metrics)
-        # one metric per test dataloader (split), made when the split is first seen
-        self.test_metrics: dict[int, ReferringSegmentationMetrics] = {}
+        # one metric set per test dataloader (split), made when the split is first seen
+        self.test_metrics: dict[int, nn.ModuleDict] = {}
         self.test_results: dict[int, dict[str, float]] = {}
 
-    def _make_metrics(self, cfg: dict[str, Any]):
-        return ReferringSegmentationMetrics(
-            threshold=cfg.get("threshold", 0.35), precision_at=tuple(cfg.get("precision_at", (0.5, 0.7, 0.9)))
-        )
+    def _make_metrics(self, cfg: dict[str, Any]) -> nn.ModuleDict:
+        """"mask" (mIoU, oIoU, Prec@X) for every task; "grasp" (J@1, J@Any) for task rgs."""
+        metrics = {"mask": ReferringSegmentationMetrics(
+            threshold=cfg.get("threshold", 0.35), precision_at=tuple(cfg.get("precision_at", (0.5, 0.7, 0.9))))}
+        if self.model.task == "rgs":
+            metrics["grasp"] = JacquardIndex(**(cfg.get("jacquard") or {}))
+        return nn.ModuleDict(metrics)
+
+    def decode(self, grasp_maps: np.ndarray, top_n: int):
+        """Top-N grasps of one sample's (4, H, W) quality / sin / cos / width maps."""
+        return decode_grasps(*grasp_maps, top_n=top_n, **self.decode_cfg)
 
     # -- steps -----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Any]):
@@ -58,7 +80,7 @@ class GroundingTask(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         out = self(batch)
-        loss = self.model.loss(out, batch["mask"])
+        loss = self.model.loss(out, batch)
         if not torch.isfinite(loss):
             raise FloatingPointError(
                 f"non-finite training loss {loss.item()} at global step {self.global_step} "
@@ -67,17 +89,21 @@ class GroundingTask(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=batch["image"].shape[0])
         return loss
 
-    def _eval_step(self, batch, metrics, stage: str):
+    def _eval_step(self, batch, metrics: nn.ModuleDict, stage: str):
         out = self(batch)
-        loss = self.model.loss(out, batch["mask"])
+        loss = self.model.loss(out, batch)
         probs = torch.sigmoid(out.logits.float())[:, 0]
         if "orig_mask" in batch:  # score on masks warped back to each image's original size
             from ..data.letterbox import unletterbox_probs
 
-            probs = unletterbox_probs(probs, batch["inverse_affine"], [m.shape for m in batch["orig_mask"]])
-            metrics.update(probs, batch["orig_mask"])
+            sizes = [m.shape for m in batch["orig_mask"]]
+            metrics["mask"].update(unletterbox_probs(probs, batch["inverse_affine"], sizes), batch["orig_mask"])
+            if "grasp" in metrics:  # decode the grasps in original pixels, where the rectangles are
+                maps = unletterbox_maps(out.grasp, batch["inverse_affine"], sizes)
+                preds = [self.decode(m, metrics["grasp"].any_of) for m in maps]
+                metrics["grasp"].update(preds, batch["grasps"])
         else:
-            metrics.update(probs, batch["mask"][:, 0])
+            metrics["mask"].update(probs, batch["mask"][:, 0])
         self.log(f"{stage}/loss", loss, batch_size=batch["image"].shape[0], sync_dist=True)
         return out
 
@@ -96,14 +122,19 @@ class GroundingTask(L.LightningModule):
         self._log_metrics(self.val_metrics, "val")
 
     def on_test_epoch_end(self):
-        for idx, metric in sorted(self.test_metrics.items()):
-            self.test_results[idx] = {k: float(v) for k, v in metric.compute().items()}
-            metric.reset()
+        for idx, metrics in sorted(self.test_metrics.items()):
+            self.test_results[idx] = {k: float(v) for k, v in self._compute(metrics).items()}
 
-    def _log_metrics(self, metrics, stage: str):
-        values = metrics.compute()
-        self.log_dict({f"{stage}/{k}": v for k, v in values.items()}, prog_bar=True)
-        metrics.reset()
+    @staticmethod
+    def _compute(metrics: nn.ModuleDict) -> dict[str, torch.Tensor]:
+        values: dict[str, torch.Tensor] = {}
+        for m in metrics.values():
+            values.update(m.compute())
+            m.reset()
+        return values
+
+    def _log_metrics(self, metrics: nn.ModuleDict, stage: str):
+        self.log_dict({f"{stage}/{k}": v for k, v in self._compute(metrics).items()}, prog_bar=True)
 
     # -- optimisation ------------------------------------------------------------------------
     def configure_optimizers(self):

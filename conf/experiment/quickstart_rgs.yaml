@@ -1,0 +1,38 @@
+# @package _global_
+# ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU in about 10 minutes:
+#   python src/train.py experiment=quickstart_rgs            (task.model.depth=false: w/o depth)
+# As the ETOG quickstart: a small random-weight CLIP (backbone=tiny) at 224 px, a 64-wide decoder,
+# no dropout, bf16 autocast, channels-last, a cosine schedule over a wall-clock budget. The depth
+# encoder starts from random weights (no ImageNet download is attempted).
+defaults:
+  - override /backbone: tiny
+  - override /task: rgs
+  - override /data: synthetic_ocid_vlg
+
+threads: 2
+backbone:
+  image_size: 224
+  adapter_dropout: 0.0
+task:
+  model:
+    depth_weights: null
+    dim: 64
+    decoder_ffn_dim: 64
+    decoder_dropout: 0.0
+  optimizer:
+    lr: 1.0e-3
+  scheduler:
+    name: cosine
+    warmup_steps: 100
+    time_budget_s: 440
+data:
+  batch_size: 8
+  eval_batch_size: 32
+  synthetic:
+    scenes: 300
+trainer:
+  max_epochs: 20
+  max_time: "00:00:07:20"
+  limit_val_batches: 4
+  precision: bf16-mixed
+channels_last: true

@@ -1,0 +1,230 @@
+"""OCID-VLG read straight from its released layout (real or synthetic), no conversion step.
+
+    <root>/OCID_sub_class_dict.py                          class dictionary (read as data, never imported)
+    <root>/<seq>/rgb/<img>.png                             640x480 RGB
+    <root>/<seq>/depth/<img>.png                           uint16 depth in millimetres (0: no return)
+    <root>/<seq>/seg_mask_instances_combi/<img>.png        instance ids
+    <root>/refer/<version>/{train,val,test}_expressions.json   {"data": [sample, ...]}
+
+A sample: image_filename "<seq>,<img>", box [x, y, w, h], grasps (M x 4 corner points), answer
+(the target's id in the instance mask), target (instance name), question (the sentence),
+program, question_index.
+
+Image, depth, mask and grasp maps are letterboxed together. Depth handling (the release's):
+metres, letterboxed with linear interpolation, then 1 - d / max(d) per image, so padding and
+pixels with no return (0) become 1 and NaN pixels become 0. A depth map that is all zero or all
+NaN is refused. Grasps of zero width or height are dropped (they cannot be drawn or scored) and
+counted in a warning naming the samples; a sample left with no grasp, or a grasp that is not
+four (x, y) corners, is an error.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..grasp import rectangles_from_corners, render_grasp_maps
+from .letterbox import letterbox_image, letterbox_mask, letterbox_matrix
+from .refer import DatasetError, read_image
+from .tokenizer import tokenize
+
+log = logging.getLogger(__name__)
+
+VERSIONS = ("multiple", "unique", "novel-instances", "novel-classes")
+SPLITS = ("train", "val", "test")
+CLASS_DICT_FILE = "OCID_sub_class_dict.py"
+HOW_TO_GET = (
+    "Download OCID-VLG (github.com/gtziafas/OCID-VLG: the OCID-VLG archive with the OCID scenes and "
+    "refer/<version>/*_expressions.json) and unpack it so that {root} holds OCID_sub_class_dict.py, the scene "
+    "folders and refer/. See data/README.md. For the synthetic stand-in use data=synthetic_ocid_vlg."
+)
+
+
+def read_class_dict(path: Path) -> dict[str, dict]:
+    """The literal dictionaries of OCID_sub_class_dict.py (cnames, subnames, sub_to_class...),
+    parsed with `ast`: the file is data, and executing a downloaded module is not needed."""
+    try:
+        tree = ast.parse(path.read_text(), filename=str(path))
+    except (OSError, SyntaxError) as e:
+        raise DatasetError(f"cannot read the OCID-VLG class dictionary {path}: {e}") from e
+    out = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            try:
+                out[node.targets[0].id] = ast.literal_eval(node.value)
+            except ValueError:
+                continue  # e.g. `colors = {... np.array(...)}`: not needed here
+    if "subnames" not in out:
+        raise DatasetError(f"{path} defines no `subnames` dictionary (instance name -> index)")
+    return out
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """Depth in metres from a uint16 millimetre PNG (or a float image already in metres)."""
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        why = "does not exist" if not path.exists() else "is unreadable or not an image"
+        raise DatasetError(f"depth image {path} {why}")
+    if d.ndim == 3:
+        raise DatasetError(f"depth image {path} has {d.shape[2]} channels; expected a single-channel uint16 (mm) image")
+    return d.astype(np.float32) / 1000.0 if d.dtype == np.uint16 else d.astype(np.float32)
+
+
+def normalise_depth(depth_m: np.ndarray, size: int, where: str) -> np.ndarray:
+    """Letterbox metres, then 1 - d / max(d) (padding and zeros -> 1, NaN -> 0). (1, S, S) float32."""
+    finite = np.isfinite(depth_m)
+    if not finite.any() or not (depth_m[finite] > 0).any():
+        raise DatasetError(f"{where}: the depth map is all zero or NaN (no sensor return at all)")
+    fwd, _ = letterbox_matrix(depth_m.shape[0], depth_m.shape[1], size)
+    nan = ~finite
+    d = cv2.warpAffine(np.where(nan, 0, depth_m).astype(np.float32), fwd, (size, size), flags=cv2.INTER_LINEAR, borderValue=0.0)
+    out = 1.0 - d / (float(d.max()) + 1e-5)
+    if nan.any():
+        out[cv2.warpAffine(nan.astype(np.uint8), fwd, (size, size), flags=cv2.INTER_NEAREST, borderValue=0) > 0] = 0.0
+    return out[None].astype(np.float32)
+
+
+def letterbox_grasp_maps(maps: np.ndarray, size: int) -> np.ndarray:
+    """(4, h, w) maps -> (4, S, S), linear, with the background value of each map as padding."""
+    fwd, _ = letterbox_matrix(maps.shape[1], maps.shape[2], size)
+    pads = (0.0, 0.0, 1.0, 0.0)  # quality, sin, cos, width
+    return np.stack([cv2.warpAffine(m, fwd, (size, size), flags=cv2.INTER_LINEAR, borderValue=pad)
+                     for m, pad in zip(maps, pads)]).astype(np.float32)
+
+
+class OCIDVLGDataset(Dataset):
+    """One item per sentence (OCID-VLG samples are sentences); rectangles kept in original pixels."""
+
+    def __init__(self, root: str | Path, version: str = "multiple", split: str = "train", image_size: int = 416,
+                 context_length: int = 20, train: bool = False, with_depth: bool = True):
+        self.root = Path(root)
+        if version not in VERSIONS:
+            raise DatasetError(f"unknown OCID-VLG version {version!r}; choose one of {list(VERSIONS)}")
+        if split not in SPLITS:
+            raise DatasetError(f"unknown OCID-VLG split {split!r}; choose one of {list(SPLITS)}")
+        self.version, self.split, self.train, self.with_depth = version, split, train, with_depth
+        self.image_size, self.context_length = image_size, context_length
+        ann = self.root / "refer" / version / f"{split}_expressions.json"
+        class_file = self.root / CLASS_DICT_FILE
+        for f in (ann, class_file):
+            if not f.is_file():
+                raise DatasetError(f"OCID-VLG: missing {f}. " + HOW_TO_GET.format(root=self.root))
+        self.classes = read_class_dict(class_file)
+        try:
+            data = json.loads(ann.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{ann} is not valid JSON: {e}") from e
+        items = data.get("data") if isinstance(data, dict) else None
+        if not isinstance(items, list):
+            raise DatasetError(f"{ann}: expected an object with a 'data' list of samples")
+        if not items:
+            raise DatasetError(f"{ann} holds no samples")
+        self.samples: list[dict[str, Any]] = []
+        self.rectangles: list[np.ndarray] = []
+        dropped: list[str] = []
+        for n, item in enumerate(items):
+            where = self._where(ann, item, n)
+            for key in ("image_filename", "grasps", "answer", "question"):
+                if key not in item:
+                    raise DatasetError(f"{where}: no '{key}' field")
+            if "," not in str(item["image_filename"]):
+                raise DatasetError(f"{where}: image_filename {item['image_filename']!r} is not '<seq>,<img>'")
+            if not str(item["question"]).strip():
+                raise DatasetError(f"{where}: empty question")
+            rects = self._rectangles(item["grasps"], where)
+            good = (rects[:, 3] > 0) & (rects[:, 4] > 0)
+            if not good.all():
+                dropped.append(f"{where} ({int((~good).sum())} of {len(rects)})")
+                rects = rects[good]
+            if len(rects) == 0:
+                raise DatasetError(f"{where}: no grasp with non-zero width and height")
+            self.samples.append(item)
+            self.rectangles.append(rects)
+        if dropped:
+            log.warning("OCID-VLG %s/%s: dropped zero-size grasps in %d samples: %s%s", version, split, len(dropped),
+                        "; ".join(dropped[:5]), " ..." if len(dropped) > 5 else "")
+        self.dropped_grasps = dropped
+
+    @staticmethod
+    def _where(ann: Path, item: dict, n: int) -> str:
+        q = item.get("question_index", n) if isinstance(item, dict) else n
+        return f"{ann.name} sample {n} (question_index {q})"
+
+    @staticmethod
+    def _rectangles(grasps, where: str) -> np.ndarray:
+        if not isinstance(grasps, list) or not grasps:
+            raise DatasetError(f"{where}: no grasps (expected a list of grasps, each four [x, y] corners)")
+        for k, g in enumerate(grasps):
+            if not isinstance(g, list | tuple) or len(g) != 4 or any(not isinstance(p, list | tuple) or len(p) != 2 for p in g):
+                n = len(g) if isinstance(g, list | tuple) else "no"
+                raise DatasetError(f"{where}: grasp {k} has {n} corners; each grasp must be four [x, y] corners")
+        corners = np.asarray(grasps, dtype=np.float64)
+        if not np.isfinite(corners).all():
+            raise DatasetError(f"{where}: a grasp corner is not a finite number")
+        return rectangles_from_corners(corners)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def paths(self, index: int) -> dict[str, Path]:
+        seq, img = str(self.samples[index]["image_filename"]).split(",", 1)
+        base = self.root / seq.strip()
+        img = img.strip()
+        return {"rgb": base / "rgb" / img, "depth": base / "depth" / img, "mask": base / "seg_mask_instances_combi" / img}
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = self.samples[index]
+        where = f"OCID-VLG {self.version}/{self.split} sample {index} (question_index {item.get('question_index')})"
+        paths = self.paths(index)
+        rgb = read_image(paths["rgb"])
+        h, w = rgb.shape[:2]
+        instances = cv2.imread(str(paths["mask"]), cv2.IMREAD_UNCHANGED)
+        if instances is None:
+            raise DatasetError(f"{where}: instance mask {paths['mask']} is missing or unreadable")
+        if instances.ndim == 3:
+            instances = instances[..., 0]
+        if instances.shape != (h, w):
+            raise DatasetError(f"{where}: instance mask {paths['mask']} is {instances.shape[::-1]}, its RGB is {(w, h)}")
+        mask = instances == int(item["answer"])
+        if not mask.any():
+            raise DatasetError(f"{where}: the instance mask {paths['mask']} has no pixel with the referred id {item['answer']}")
+        rects = self.rectangles[index]
+        maps = letterbox_grasp_maps(render_grasp_maps(rects, h, w), self.image_size)
+        image, inverse = letterbox_image(rgb, self.image_size)
+        out = {
+            "image": torch.from_numpy(image),
+            "tokens": tokenize(str(item["question"]), self.context_length),
+            "mask": torch.from_numpy(letterbox_mask(mask, self.image_size)).float()[None],
+            "grasp_maps": torch.from_numpy(maps),
+            "sentence": str(item["question"]),
+            "index": index,
+        }
+        if self.with_depth:
+            depth = read_depth(paths["depth"])
+            if depth.shape != (h, w):
+                raise DatasetError(f"{where}: depth {paths['depth']} is {depth.shape[::-1]}, its RGB {paths['rgb']} is {(w, h)}")
+            out["depth"] = torch.from_numpy(normalise_depth(depth, self.image_size, where))
+        if not self.train:
+            out["orig_mask"] = torch.from_numpy(mask.astype(np.uint8))
+            out["grasps"] = torch.from_numpy(rects)
+            out["inverse_affine"] = torch.from_numpy(inverse)
+            out["image_path"] = str(paths["rgb"])
+        return out
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack tensors of one shape; keep per-sample lists of the rest (masks, rectangles, text)."""
+    out: dict[str, Any] = {}
+    for k in items[0]:
+        vals = [it[k] for it in items]
+        out[k] = torch.stack(vals) if k not in ("orig_mask", "grasps") and isinstance(vals[0], torch.Tensor) else vals
+    return out
+

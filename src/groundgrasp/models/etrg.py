@@ -1,0 +1,141 @@
+"""ETRG-A: referring grasp synthesis (mask + quality / sin 2θ / cos 2θ / width maps), with depth fusion."""
+
+from __future__ import annotations
+
+import logging
+import urllib.request
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+
+from ..modules.decoder import (
+    DynamicKernelProjector,
+    PixelSentenceFusion,
+    PixelWordsDecoder,
+    dice_loss,
+)
+from .base import GroundingModel
+
+log = logging.getLogger(__name__)
+
+RESNET18_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"  # torchvision IMAGENET1K_V1
+# The projector's map order is the release's order of visual channel groups. (Its five biases
+# come in another order, mask, quality, sin, cos, width: an importer of its weights must permute.)
+PROJECTOR_MAPS = ("mask", "quality", "width", "sin", "cos")
+
+
+def _imagenet_resnet18_state(weights: str | None) -> dict[str, torch.Tensor] | None:
+    """ImageNet ResNet-18 weights: a local file, torch's hub cache, or a download; None if none."""
+    if weights is None:
+        return None
+    if weights != "imagenet":
+        path = Path(weights).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(f"model.depth_weights={weights!r}: no such file (a torchvision ResNet-18 state dict)")
+        return torch.load(path, map_location="cpu", weights_only=True)
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(RESNET18_URL).name
+    if not cached.is_file():
+        try:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cached.with_suffix(".part")
+            with urllib.request.urlopen(RESNET18_URL, timeout=10) as r, open(tmp, "wb") as f:
+                f.write(r.read())
+            tmp.replace(cached)
+        except Exception as e:  # offline: the issue's documented behaviour is random init, loudly
+            warnings.warn(
+                f"ImageNet ResNet-18 weights for the depth encoder are not available (looked for {cached}, "
+                f"download from {RESNET18_URL} failed: {e}); the depth encoder starts from RANDOM weights. "
+                "Put the file there (or set model.depth_weights to its path) to match the release.",
+                stacklevel=3,
+            )
+            return None
+    return torch.load(cached, map_location="cpu", weights_only=True)
+
+
+class DepthEncoder(nn.Module):
+    """The release's depth branch: a trainable ResNet-18 whose first conv is 3x3 stride 1, so that
+    it ends on the adapter's grid (26x26 at 416 px), then a 1x1 conv to the adapter width."""
+
+    def __init__(self, out_dim: int = 64, weights: str | None = "imagenet"):
+        super().__init__()
+        net = torchvision.models.resnet18(weights=None)
+        state = _imagenet_resnet18_state(weights)
+        if state is not None:
+            net.load_state_dict(state)
+        self.conv1 = nn.Conv2d(3, 64, kernel_size=3, stride=1, padding=1, bias=False)
+        nn.init.kaiming_normal_(self.conv1.weight, mode="fan_in", nonlinearity="relu")
+        self.bn1, self.relu, self.maxpool = net.bn1, net.relu, net.maxpool
+        self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
+        self.project = nn.Conv2d(512, out_dim, kernel_size=1, bias=False)
+        nn.init.kaiming_normal_(self.project.weight, mode="fan_in", nonlinearity="relu")
+        self.pretrained = state is not None
+
+    def forward(self, depth: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) normalised depth -> (B, (H/16)*(W/16), out_dim) tokens."""
+        x = depth.expand(-1, 3, -1, -1) if depth.shape[1] == 1 else depth
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.project(x).flatten(2).transpose(1, 2)
+
+
+@dataclass
+class GraspSynthesisOutput:
+    logits: torch.Tensor  # (B, 1, H, W) mask logits at the input size
+    grasp: torch.Tensor  # (B, 4, H, W) quality, sin 2θ, cos 2θ, width (MAP_NAMES order), at the input size
+    fc: torch.Tensor  # (B, 512, h, w) f_c, the pixel-words decoder output
+
+
+class ETRGA(GroundingModel):
+    task = "rgs"
+    decoder_modules = ("fusion", "decoder", "projector")
+
+    def __init__(
+        self,
+        backbone: dict[str, Any],
+        depth: bool = True,
+        depth_weights: str | None = "imagenet",
+        dim: int = 512,
+        decoder_layers: int = 3,
+        decoder_heads: int = 8,
+        decoder_ffn_dim: int = 512,
+        decoder_dropout: float = 0.1,
+        dice_weight: float = 0.1,
+    ):
+        backbone = {**backbone, "use_depth": bool(depth)}
+        super().__init__(backbone)
+        self.config.update(depth=bool(depth), depth_weights=depth_weights, dim=dim, decoder_layers=decoder_layers,
+                           decoder_heads=decoder_heads, decoder_ffn_dim=decoder_ffn_dim,
+                           decoder_dropout=decoder_dropout, dice_weight=dice_weight)
+        self.use_depth = bool(depth)
+        self.dice_weight = dice_weight
+        shapes = self.backbone.output_shapes()
+        self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
+        self.fusion = PixelSentenceFusion(shapes, dim)
+        self.decoder = PixelWordsDecoder(shapes.word_dim, dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout)
+        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=len(PROJECTOR_MAPS))
+
+    def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None = None) -> GraspSynthesisOutput:
+        depth_tokens = None
+        if self.use_depth:
+            if depth is None:
+                raise ValueError("this ETRG-A model fuses depth (model.depth=true): pass a (B, 1, H, W) depth map")
+            depth_tokens = self.depth_encoder(depth.to(image.dtype))
+        feats = self.backbone(image, tokens, depth_tokens)
+        fused = self.fusion(feats.levels, feats.sentence)
+        fc = self.decoder(fused, feats.words, feats.pad_mask)
+        maps = F.interpolate(self.projector(fc, feats.sentence), size=image.shape[-2:], mode="bilinear")
+        mask, quality, width, sin, cos = maps.split(1, dim=1)
+        return GraspSynthesisOutput(mask, torch.cat([quality, sin, cos, width], dim=1), fc)
+
+    def loss(self, out: GraspSynthesisOutput, batch: dict) -> torch.Tensor:
+        """BCE + 0.1 Dice on the mask, smooth-L1 (weight 1) on each grasp map, as the release."""
+        logits, mask = out.logits.float(), batch["mask"]
+        loss = F.binary_cross_entropy_with_logits(logits, mask) + self.dice_weight * dice_loss(logits, mask)
+        pred, target = out.grasp.float(), batch["grasp_maps"]
+        return loss + F.smooth_l1_loss(pred, target, reduction="none").mean(dim=(0, 2, 3)).sum()

@@ -1,0 +1,189 @@
+"""ETRG-A: OCID-VLG reading (real layout, synthetic data), its bad inputs, the model, task=rgs."""
+
+import json
+import shutil
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from conftest import compose, tiny_rgs_overrides
+
+from groundgrasp.data.ocid_vlg import VERSIONS, OCIDVLGDataset, collate, read_class_dict
+from groundgrasp.data.refer import DatasetError
+from groundgrasp.grasp import decode_grasps, jacquard_hit
+
+
+def test_every_version_and_split_reads(synthetic_ocid_root):
+    for version in VERSIONS:
+        for split in ("train", "test"):
+            ds = OCIDVLGDataset(synthetic_ocid_root, version, split, image_size=128)
+            assert len(ds) > 0
+    ds = OCIDVLGDataset(synthetic_ocid_root, "multiple", "test", image_size=128)
+    item = ds[0]
+    assert item["image"].shape == (3, 128, 128) and item["depth"].shape == (1, 128, 128)
+    assert item["grasp_maps"].shape == (4, 128, 128) and item["mask"].shape == (1, 128, 128)
+    assert item["orig_mask"].shape == (480, 640) and item["grasps"].shape[1] == 5
+    d = item["depth"]
+    assert 0 <= d.min() and d.max() <= 1 and (d[0, :10] == 1).all()  # letterbox padding rows are 1
+    batch = collate([ds[0], ds[1]])
+    assert batch["image"].shape[0] == 2 and isinstance(batch["grasps"], list)
+
+
+def test_class_dictionary_is_read_as_data_not_executed(tmp_path):
+    f = tmp_path / "OCID_sub_class_dict.py"
+    f.write_text("import numpy as np\nraise SystemExit('executed')\nsubnames = {'apple_1': 1}\n"
+                 "colors = {'b': np.array([0.0, 0.0, 1.0]) * 255}\n")
+    d = read_class_dict(f)
+    assert d["subnames"] == {"apple_1": 1} and "colors" not in d
+
+
+def test_synthetic_novel_splits_hold_out_their_targets(synthetic_ocid_root):
+    for version, field in (("novel-instances", "target"), ("novel-classes", "class")):
+        train = json.loads((synthetic_ocid_root / "refer" / version / "train_expressions.json").read_text())["data"]
+        test = json.loads((synthetic_ocid_root / "refer" / version / "test_expressions.json").read_text())["data"]
+        assert train and test
+        assert not {s[field] for s in train} & {s[field] for s in test}
+
+
+def test_ground_truth_maps_decode_to_hits(synthetic_ocid_root):
+    """The training maps of real samples decode back to grasps that score J@1 = 1 on them."""
+    from groundgrasp.data.ocid_vlg import letterbox_grasp_maps  # noqa: F401  (maps rendered at 640x480)
+    from groundgrasp.grasp import render_grasp_maps
+
+    ds = OCIDVLGDataset(synthetic_ocid_root, "multiple", "test", image_size=416)
+    hits = []
+    for i in range(min(len(ds), 20)):
+        rects = ds.rectangles[i]
+        grasps = decode_grasps(*render_grasp_maps(rects, 480, 640), top_n=1)
+        hits.append(jacquard_hit([g.as_array() for g in grasps], rects))
+    assert all(hits)
+
+
+def _copy(root, tmp_path):
+    dst = tmp_path / "ocid"
+    shutil.copytree(root, dst)
+    return dst
+
+
+def _edit_first_sample(root, fn):
+    """Edit sample 0 of a pristine copy of the test split (earlier edits are undone)."""
+    f = root / "refer" / "multiple" / "test_expressions.json"
+    pristine = f.with_suffix(".orig")
+    if not pristine.exists():
+        shutil.copy(f, pristine)
+    data = json.loads(pristine.read_text())
+    fn(data["data"][0])
+    f.write_text(json.dumps(data))
+    return data["data"][0]
+
+
+def _files(root, sample):
+    seq, img = sample["image_filename"].split(",")
+    return {k: root / seq / k / img for k in ("rgb", "depth", "seg_mask_instances_combi")}
+
+
+def test_bad_grasps_are_named(synthetic_ocid_root, tmp_path):
+    root = _copy(synthetic_ocid_root, tmp_path)
+    _edit_first_sample(root, lambda s: s.__setitem__("grasps", [s["grasps"][0][:3]]))
+    with pytest.raises(DatasetError, match=r"test_expressions.json sample 0 .*grasp 0 has 3 corners"):
+        OCIDVLGDataset(root, "multiple", "test")
+
+    def zero_width(s):  # p4 = p1 and p3 = p2: width 0; plus one good grasp
+        g = s["grasps"][0]
+        s["grasps"] = [[g[0], g[1], g[1], g[0]], g]
+    _edit_first_sample(root, zero_width)
+    ds = OCIDVLGDataset(root, "multiple", "test")  # the degenerate grasp is dropped, and said so
+    assert len(ds.rectangles[0]) == 1 and "sample 0" in ds.dropped_grasps[0]
+    _edit_first_sample(root, lambda s: s.__setitem__("grasps", [[s["grasps"][0][0]] * 4]))
+    with pytest.raises(DatasetError, match="sample 0 .*no grasp with non-zero width"):
+        OCIDVLGDataset(root, "multiple", "test")
+
+
+def test_bad_depth_and_masks_are_named(synthetic_ocid_root, tmp_path):
+    root = _copy(synthetic_ocid_root, tmp_path)
+    sample = json.loads((root / "refer" / "multiple" / "test_expressions.json").read_text())["data"][0]
+    files = _files(root, sample)
+    ds = OCIDVLGDataset(root, "multiple", "test")
+    depth = cv2.imread(str(files["depth"]), cv2.IMREAD_UNCHANGED)
+
+    cv2.imwrite(str(files["depth"]), np.zeros_like(depth))
+    with pytest.raises(DatasetError, match="sample 0 .*all zero or NaN"):
+        ds[0]
+    cv2.imwrite(str(files["depth"]), cv2.resize(depth, (320, 240), interpolation=cv2.INTER_NEAREST))
+    with pytest.raises(DatasetError, match=r"sample 0 .*depth .* is \(320, 240\), its RGB .* is \(640, 480\)"):
+        ds[0]
+    files["depth"].unlink()
+    with pytest.raises(DatasetError, match="depth image .* does not exist"):
+        ds[0]
+    # NaN pixels (float depth files): documented handling, they normalise to 0
+    nan_depth = (depth.astype(np.float32) / 1000)
+    nan_depth[200:240, 300:340] = np.nan
+    from groundgrasp.data.ocid_vlg import normalise_depth
+
+    out = normalise_depth(nan_depth, 416, "test")
+    assert np.isfinite(out).all() and out[0, 52 + int(220 * 0.65), int(320 * 0.65)] == 0.0  # (220, 320) letterboxed
+    cv2.imwrite(str(files["depth"]), depth)
+    ids = cv2.imread(str(files["seg_mask_instances_combi"]), cv2.IMREAD_UNCHANGED)
+    ids[ids == sample["answer"]] = 0
+    cv2.imwrite(str(files["seg_mask_instances_combi"]), ids)
+    with pytest.raises(DatasetError, match=f"sample 0 .*no pixel with the referred id {sample['answer']}"):
+        ds[0]
+
+
+def test_missing_dataset_says_how_to_get_it(tmp_path):
+    with pytest.raises(DatasetError, match="OCID-VLG: missing .*test_expressions.json.*github.com/gtziafas/OCID-VLG"):
+        OCIDVLGDataset(tmp_path / "nowhere", "multiple", "test")
+    with pytest.raises(DatasetError, match="unknown OCID-VLG version"):
+        OCIDVLGDataset(tmp_path, "several", "test")
+
+
+def test_etrg_parameter_count_matches_the_release():
+    import groundgrasp
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = groundgrasp.create_model("rgs", "r50", depth_weights=None)
+    s = model.parameter_summary()
+    assert s["adapter"] == 2_036_608 and s["depth"] == 11_201_600
+    assert s["trainable"] == 44_412_357  # the release's own count (paper: 44.41M)
+    x = torch.randn(1, 3, 416, 416)
+    model.eval()
+    with torch.no_grad():
+        out = model(x, torch.randint(1, 400, (1, 20)), torch.rand(1, 1, 416, 416))
+    assert out.logits.shape == (1, 1, 416, 416) and out.grasp.shape == (1, 4, 416, 416)
+    with pytest.raises(ValueError, match="pass a .* depth map"):
+        model(x, torch.randint(1, 400, (1, 20)))
+
+
+def test_depth_off_removes_the_branch():
+    import groundgrasp
+
+    model = groundgrasp.create_model("rgs", "tiny", image_size=128, depth=False, dim=64, decoder_ffn_dim=64)
+    s = model.parameter_summary()
+    assert s["depth"] == 0 and model.backbone.adapter.depth_norm is None
+    out = model(torch.randn(2, 3, 128, 128), torch.randint(1, 400, (2, 20)))
+    assert out.grasp.shape == (2, 4, 128, 128)
+
+
+@pytest.mark.parametrize("depth", ["true", "false"])
+def test_rgs_trains_evaluates_and_saves_pictures(synthetic_ocid_root, tmp_path, depth):
+    from groundgrasp.training.run import evaluate, train
+
+    cfg = compose(tiny_rgs_overrides(synthetic_ocid_root, tmp_path) + [f"task.model.depth={depth}"], output_dir=tmp_path / "run")
+    metrics, objects = train(cfg)
+    for k in ("val/J@1", "val/J@Any", "val/mIoU", "test/test/J@1", "test/val/J@Any"):
+        assert k in metrics and 0.0 <= metrics[k] <= 1.0
+    pics = sorted((objects["output_dir"] / "pictures").glob("*.png"))
+    assert len(pics) == 2 and cv2.imread(str(pics[0])).shape[1] == 3 * 128
+    ckpt = objects["output_dir"] / "checkpoints" / "last.ckpt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    assert not any(k.startswith("model.backbone.clip.") for k in state)
+    assert any(k.startswith("model.depth_encoder.") for k in state) == (depth == "true")
+    ev = compose(tiny_rgs_overrides(synthetic_ocid_root, tmp_path) + [f"task.model.depth={depth}", f"ckpt_path={ckpt}"],
+                 config_name="eval", output_dir=tmp_path / "eval")
+    results, _ = evaluate(ev)
+    assert set(results) == {"val", "test"} and "J@1" in results["test"]
+    saved = json.loads((tmp_path / "eval" / "test_metrics.json").read_text())
+    assert saved["splits"]["test"]["J@Any"] == pytest.approx(results["test"]["J@Any"])
