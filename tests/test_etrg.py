@@ -49,7 +49,6 @@ def test_synthetic_novel_splits_hold_out_their_targets(synthetic_ocid_root):
 
 def test_ground_truth_maps_decode_to_hits(synthetic_ocid_root):
     """The training maps of real samples decode back to grasps that score J@1 = 1 on them."""
-    from groundgrasp.data.ocid_vlg import letterbox_grasp_maps  # noqa: F401  (maps rendered at 640x480)
     from groundgrasp.grasp import render_grasp_maps
 
     ds = OCIDVLGDataset(synthetic_ocid_root, "multiple", "test", image_size=416)
@@ -59,6 +58,26 @@ def test_ground_truth_maps_decode_to_hits(synthetic_ocid_root):
         grasps = decode_grasps(*render_grasp_maps(rects, 480, 640), top_n=1)
         hits.append(jacquard_hit([g.as_array() for g in grasps], rects))
     assert all(hits)
+
+
+def test_maps_drawn_in_the_letterbox_frame_match_the_release_render_then_warp(synthetic_ocid_root):
+    from groundgrasp.data.letterbox import letterbox_matrix
+    from groundgrasp.data.ocid_vlg import letterbox_grasp_maps
+    from groundgrasp.grasp import render_grasp_maps
+
+    ds = OCIDVLGDataset(synthetic_ocid_root, "multiple", "test", image_size=416)
+    fwd, _ = letterbox_matrix(480, 640, 416)
+    for i in range(5):
+        rects = ds.rectangles[i]
+        ours = letterbox_grasp_maps(rects, 480, 640, 416)
+        full = render_grasp_maps(rects, 480, 640)  # the release: draw at 640x480, warp linearly
+        warped = np.stack([cv2.warpAffine(m, fwd, (416, 416), flags=cv2.INTER_LINEAR, borderValue=b)
+                           for m, b in zip(full, (0, 0, 1, 0))])
+        # equal up to resampling: thin fills rasterise a pixel apart at the two resolutions
+        assert np.abs(ours[0] - warped[0]).max() < 0.25 and np.abs(ours[0] - warped[0]).mean() < 0.001  # quality
+        assert np.abs(ours[3] - warped[3]).max() < 0.2 and np.abs(ours[3] - warped[3]).mean() < 0.001  # width
+        inside = (np.abs(ours[1] - warped[1]) < 0.05) & (np.abs(ours[2] - warped[2]) < 0.05)
+        assert inside.mean() > 0.995  # sin / cos differ only along rectangle edges
 
 
 def _copy(root, tmp_path):

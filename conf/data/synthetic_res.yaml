@@ -3,7 +3,7 @@ _target_: groundgrasp.data.datamodule.ReferringDataModule
 root: ${paths.data_dir}/synthetic_res
 dataset: synthetic_res
 split_by: unc
-image_dir: ${data.root}/images/train2014
+image_dir: ${.root}/images/train2014   # relative: right wherever this config is placed (debug=smoke)
 train_split: train
 val_split: val
 test_splits: [val, testA, testB]

@@ -1,9 +1,12 @@
 # @package _global_
 # ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU in about 10 minutes:
 #   python src/train.py experiment=quickstart_rgs            (task.model.depth=false: w/o depth)
-# As the ETOG quickstart: a small random-weight CLIP (backbone=tiny) at 224 px, a 64-wide decoder,
-# no dropout, bf16 autocast, channels-last, a cosine schedule over a wall-clock budget. The depth
-# encoder starts from random weights (no ImageNet download is attempted).
+# As the ETOG quickstart: a small random-weight CLIP (backbone=tiny), a 64-wide decoder, no
+# dropout, bf16 autocast, channels-last, a cosine schedule over a wall-clock budget; at 160 px,
+# because the depth branch (the release's ResNet-18 with a stride-1 first conv) costs 3x the rest
+# of a step; the mask loss with the Dice term at weight 1 (as ETOG; the release's 0.1 leaves the
+# mask empty for the first epochs of a short run). The depth encoder starts from random weights
+# (no ImageNet download is attempted).
 defaults:
   - override /backbone: tiny
   - override /task: rgs
@@ -11,11 +14,12 @@ defaults:
 
 threads: 2
 backbone:
-  image_size: 224
+  image_size: 160
   adapter_dropout: 0.0
 task:
   model:
     depth_weights: null
+    dice_weight: 1.0
     dim: 64
     decoder_ffn_dim: 64
     decoder_dropout: 0.0
@@ -25,6 +29,8 @@ task:
     name: cosine
     warmup_steps: 100
     time_budget_s: 440
+  monitor: val/loss       # J@1 ties at 0 for the first epochs of a short run; keep the lowest loss
+  monitor_mode: min
 data:
   batch_size: 8
   eval_batch_size: 32

@@ -16,7 +16,8 @@ task:
     decoder_heads: 8
     decoder_ffn_dim: 512
     decoder_dropout: 0.1
-    dice_weight: 0.1         # mask loss = BCE + 0.1 Dice; grasp maps: smooth-L1, weight 1 each
+    dice_weight: 0.1         # mask loss = BCE + 0.1 Dice
+    grasp_weight: 1.0        # grasp maps: smooth-L1, weight 1 each (the release)
   optimizer:
     name: adamw
     lr: 1.0e-4

@@ -109,17 +109,20 @@ def _fill(shape: tuple[int, int], corners: np.ndarray) -> np.ndarray:
 
 
 def render_grasp_maps(rects: np.ndarray, height: int, width: int, width_scale: float = WIDTH_SCALE,
-                      sigma: float = MAP_SIGMA) -> np.ndarray:
+                      sigma: float = MAP_SIGMA, opening_px: np.ndarray | None = None) -> np.ndarray:
     """(4, H, W) float32 training maps (quality, sin 2θ, cos 2θ, width) for (M, 5) rectangles.
 
+    `opening_px`: the opening each width-map value encodes (default: the rectangles' own widths);
+    given when drawing in a resized frame, whose widths map values must stay in original pixels.
     Later rectangles overwrite earlier ones where they overlap, as in the release.
     """
     rects = np.asarray(rects, dtype=np.float64).reshape(-1, 5)
+    openings = rects[:, 3] if opening_px is None else np.asarray(opening_px, dtype=np.float64).reshape(-1)
     fill = np.zeros((height, width), np.float32)
     sin = np.zeros((height, width), np.float32)
     cos = np.ones((height, width), np.float32)
     wid = np.zeros((height, width), np.float32)
-    for r in rects:
+    for r, opening in zip(rects, openings):
         half = r.copy()
         half[3] = r[3] / 2  # filled at half the opening: the centre region is where to grasp
         m = _fill((height, width), rectangle_corners(half)[0])
@@ -127,7 +130,7 @@ def render_grasp_maps(rects: np.ndarray, height: int, width: int, width_scale: f
         fill[m] = 1.0
         sin[m] = math.sin(2 * t)
         cos[m] = math.cos(2 * t)
-        wid[m] = min(max(r[3], 0.0), width_scale) / width_scale
+        wid[m] = min(max(opening, 0.0), width_scale) / width_scale
     blur = dict(ksize=(0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
     quality = cv2.GaussianBlur(fill, **blur)
     wid = cv2.GaussianBlur(wid, **blur)

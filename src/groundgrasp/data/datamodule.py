@@ -1,20 +1,98 @@
-"""LightningDataModules: referring segmentation (refer layout) and OCID-VLG, real or synthetic."""
+"""LightningDataModules: referring segmentation (refer layout) and OCID-VLG, real or synthetic.
+
+Sampling is made resumable and distribution-safe here rather than left to defaults:
+- training shuffles with a DistributedSampler seeded by the run's seed and re-seeded per epoch
+  (Lightning calls `set_epoch`), on one process as on many, so a run resumed at an epoch boundary
+  sees the same order as an uninterrupted one;
+- evaluation shards the data across processes without padding (torch's DistributedSampler
+  repeats samples to even out ranks, which would count them twice), so the metrics of a DDP run,
+  summed through torchmetrics states, equal the single-process ones.
+"""
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import lightning as L
-from torch.utils.data import DataLoader
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from .refer import ReferDataset, collate
+from .refer import ReferDataset
+from .refer import collate as refer_collate
 
 log = logging.getLogger(__name__)
 
 
-class ReferringDataModule(L.LightningDataModule):
+def _world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size(), dist.get_rank()
+    return 1, 0
+
+
+class UnpaddedShardSampler(DistributedSampler):
+    """Rank r of W gets samples r, r+W, r+2W, ...: every sample exactly once over all ranks.
+
+    A DistributedSampler subclass so that Lightning keeps it instead of injecting its own."""
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int):
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False, drop_last=False)
+        self.num_samples = len(range(rank, len(dataset), num_replicas))  # type: ignore[arg-type]
+        self.total_size = len(dataset)  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(range(self.rank, self.total_size, self.num_replicas))
+
+
+class _GroundingDataModule(L.LightningDataModule):
+    """What both datamodules share: splits, loaders, samplers. Subclasses make the datasets."""
+
+    collate_fn: Callable[[list[dict[str, Any]]], dict[str, Any]]
+
+    def __init__(self, train_split: str, val_split: str, test_splits: list[str] | None, batch_size: int,
+                 eval_batch_size: int, num_workers: int, seed: int, default_test_splits: list[str]):
+        super().__init__()
+        self.train_split, self.val_split = train_split, val_split
+        self.test_splits = list(test_splits or default_test_splits)
+        self.batch_size, self.eval_batch_size, self.num_workers = batch_size, eval_batch_size, num_workers
+        self.seed = seed
+
+    def make_dataset(self, split: str, train: bool = False) -> Dataset:
+        raise NotImplementedError
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit"):
+            self.train_set = self.make_dataset(self.train_split, train=True)
+            self.val_set = self.make_dataset(self.val_split)
+        if stage in (None, "validate") and not hasattr(self, "val_set"):
+            self.val_set = self.make_dataset(self.val_split)
+        if stage in (None, "test"):
+            self.test_sets = {s: self.make_dataset(s) for s in self.test_splits}
+
+    def _loader(self, ds: Dataset, train: bool, batch_size: int) -> DataLoader:
+        world, rank = _world()
+        if train:
+            sampler = DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=self.seed, drop_last=False)
+        else:
+            sampler = UnpaddedShardSampler(ds, world, rank)
+        return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=self.num_workers,
+                          collate_fn=type(self).collate_fn, persistent_workers=self.num_workers > 0, drop_last=False)
+
+    def train_dataloader(self):
+        return self._loader(self.train_set, True, self.batch_size)
+
+    def val_dataloader(self):
+        return self._loader(self.val_set, False, self.eval_batch_size)
+
+    def test_dataloader(self):
+        return [self._loader(ds, False, self.eval_batch_size) for ds in self.test_sets.values()]
+
+
+class ReferringDataModule(_GroundingDataModule):
+    collate_fn = staticmethod(refer_collate)
+
     def __init__(
         self,
         root: str,
@@ -30,13 +108,11 @@ class ReferringDataModule(L.LightningDataModule):
         eval_batch_size: int = 16,
         num_workers: int = 0,
         synthetic: dict[str, Any] | None = None,
+        seed: int = 0,
     ):
-        super().__init__()
+        super().__init__(train_split, val_split, test_splits, batch_size, eval_batch_size, num_workers, seed, [val_split])
         self.root, self.dataset, self.split_by, self.image_dir = Path(root), dataset, split_by, Path(image_dir)
         self.image_size, self.context_length = image_size, context_length
-        self.train_split, self.val_split = train_split, val_split
-        self.test_splits = list(test_splits or [val_split])
-        self.batch_size, self.eval_batch_size, self.num_workers = batch_size, eval_batch_size, num_workers
         self.synthetic = dict(synthetic) if synthetic else None
         self.allowed_splits = ("train", "val", "testA", "testB") if self.synthetic else None
 
@@ -57,30 +133,8 @@ class ReferringDataModule(L.LightningDataModule):
             train=train, allowed_splits=self.allowed_splits,
         )
 
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit"):
-            self.train_set = self.make_dataset(self.train_split, train=True)
-            self.val_set = self.make_dataset(self.val_split)
-        if stage in (None, "validate") and not hasattr(self, "val_set"):
-            self.val_set = self.make_dataset(self.val_split)
-        if stage in (None, "test"):
-            self.test_sets = {s: self.make_dataset(s) for s in self.test_splits}
 
-    def _loader(self, ds, shuffle: bool, batch_size: int) -> DataLoader:
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers, collate_fn=collate,
-                          persistent_workers=self.num_workers > 0, drop_last=False)
-
-    def train_dataloader(self):
-        return self._loader(self.train_set, True, self.batch_size)
-
-    def val_dataloader(self):
-        return self._loader(self.val_set, False, self.eval_batch_size)
-
-    def test_dataloader(self):
-        return [self._loader(ds, False, self.eval_batch_size) for ds in self.test_sets.values()]
-
-
-class OCIDVLGDataModule(L.LightningDataModule):
+class OCIDVLGDataModule(_GroundingDataModule):
     """OCID-VLG (one of its four versions) from its released layout; with `synthetic` settings
     the synthetic stand-in is generated under `root` on first use."""
 
@@ -98,14 +152,18 @@ class OCIDVLGDataModule(L.LightningDataModule):
         num_workers: int = 0,
         with_depth: bool = True,
         synthetic: dict[str, Any] | None = None,
+        seed: int = 0,
     ):
-        super().__init__()
+        super().__init__(train_split, val_split, test_splits, batch_size, eval_batch_size, num_workers, seed, ["test"])
         self.root, self.version = Path(root), version
         self.image_size, self.context_length, self.with_depth = image_size, context_length, with_depth
-        self.train_split, self.val_split = train_split, val_split
-        self.test_splits = list(test_splits or ["test"])
-        self.batch_size, self.eval_batch_size, self.num_workers = batch_size, eval_batch_size, num_workers
         self.synthetic = dict(synthetic) if synthetic else None
+
+    @staticmethod
+    def collate_fn(items):
+        from .ocid_vlg import collate
+
+        return collate(items)
 
     def prepare_data(self) -> None:
         if not self.synthetic:
@@ -123,27 +181,3 @@ class OCIDVLGDataModule(L.LightningDataModule):
 
         return OCIDVLGDataset(self.root, self.version, split, self.image_size, self.context_length, train=train,
                               with_depth=self.with_depth)
-
-    def setup(self, stage: str | None = None) -> None:
-        if stage in (None, "fit"):
-            self.train_set = self.make_dataset(self.train_split, train=True)
-            self.val_set = self.make_dataset(self.val_split)
-        if stage in (None, "validate") and not hasattr(self, "val_set"):
-            self.val_set = self.make_dataset(self.val_split)
-        if stage in (None, "test"):
-            self.test_sets = {s: self.make_dataset(s) for s in self.test_splits}
-
-    def _loader(self, ds, shuffle: bool, batch_size: int) -> DataLoader:
-        from .ocid_vlg import collate as ocid_collate
-
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers, collate_fn=ocid_collate,
-                          persistent_workers=self.num_workers > 0, drop_last=False)
-
-    def train_dataloader(self):
-        return self._loader(self.train_set, True, self.batch_size)
-
-    def val_dataloader(self):
-        return self._loader(self.val_set, False, self.eval_batch_size)
-
-    def test_dataloader(self):
-        return [self._loader(ds, False, self.eval_batch_size) for ds in self.test_sets.values()]

@@ -7,7 +7,10 @@ import multiprocessing as mp
 import os
 import shutil
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -41,17 +44,31 @@ def map_scenes(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, desc
     if workers > 1 and not _spawn_can_import_main():
         workers = 1  # e.g. code piped to `python -`: spawned workers could not start, the pool would hang
     if workers > 1:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            return list(tqdm(pool.imap(fn, jobs, chunksize=4), **bar))
+        # An executor, not a Pool: workers that die (e.g. a calling script without an
+        # `if __name__ == "__main__":` guard, which spawn re-imports) raise instead of hanging.
+        try:
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                return list(tqdm(pool.map(fn, jobs, chunksize=4), **bar))
+        except BrokenProcessPool as e:
+            raise RuntimeError(
+                f"{desc}: its worker processes died. If you call this from a script, put the call under "
+                "`if __name__ == \"__main__\":` (worker processes re-import the script), or generate with one "
+                "process (data.synthetic.workers=1 / workers=1)"
+            ) from e
     return [fn(j) for j in tqdm(jobs, **bar)]
 
 
-def staging_dir(root: Path) -> Path:
-    """A fresh temporary sibling of `root` to generate into."""
+@contextmanager
+def staging_dir(root: Path) -> Iterator[Path]:
+    """A fresh temporary sibling of `root` to generate into; removed if generation fails."""
     tmp = root.with_name(root.name + f".tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    return tmp
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def publish(tmp: Path, root: Path, complete: Callable[[Path], bool], settings: dict[str, Any]) -> Path:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..grasp import rectangles_from_corners, render_grasp_maps
+from ..grasp import MAP_SIGMA, rectangles_from_corners, render_grasp_maps
 from .letterbox import letterbox_image, letterbox_mask, letterbox_matrix
 from .refer import DatasetError, read_image
 from .tokenizer import tokenize
@@ -92,12 +92,19 @@ def normalise_depth(depth_m: np.ndarray, size: int, where: str) -> np.ndarray:
     return out[None].astype(np.float32)
 
 
-def letterbox_grasp_maps(maps: np.ndarray, size: int) -> np.ndarray:
-    """(4, h, w) maps -> (4, S, S), linear, with the background value of each map as padding."""
-    fwd, _ = letterbox_matrix(maps.shape[1], maps.shape[2], size)
-    pads = (0.0, 0.0, 1.0, 0.0)  # quality, sin, cos, width
-    return np.stack([cv2.warpAffine(m, fwd, (size, size), flags=cv2.INTER_LINEAR, borderValue=pad)
-                     for m, pad in zip(maps, pads)]).astype(np.float32)
+def letterbox_grasp_maps(rects: np.ndarray, height: int, width: int, size: int) -> np.ndarray:
+    """(4, S, S) training maps of (M, 5) rectangles given in an (height, width) image's pixels.
+
+    Drawn directly in the letterboxed frame (rectangles and σ scaled, width values kept in
+    original pixels): the release draws at the original size and warps the maps, which gives
+    the same maps up to resampling (tests/test_etrg.py) at a tenth of the cost at 416 px."""
+    fwd, _ = letterbox_matrix(height, width, size)
+    scale = fwd[0, 0]
+    framed = np.asarray(rects, dtype=np.float64).reshape(-1, 5).copy()
+    framed[:, 0] = framed[:, 0] * scale + fwd[0, 2]
+    framed[:, 1] = framed[:, 1] * scale + fwd[1, 2]
+    framed[:, 3:5] *= scale
+    return render_grasp_maps(framed, size, size, sigma=MAP_SIGMA * scale, opening_px=np.asarray(rects)[:, 3])
 
 
 class OCIDVLGDataset(Dataset):
@@ -197,7 +204,7 @@ class OCIDVLGDataset(Dataset):
         if not mask.any():
             raise DatasetError(f"{where}: the instance mask {paths['mask']} has no pixel with the referred id {item['answer']}")
         rects = self.rectangles[index]
-        maps = letterbox_grasp_maps(render_grasp_maps(rects, h, w), self.image_size)
+        maps = letterbox_grasp_maps(rects, h, w, self.image_size)
         image, inverse = letterbox_image(rgb, self.image_size)
         out = {
             "image": torch.from_numpy(image),

@@ -244,43 +244,43 @@ def generate_synthetic_ocid_vlg(
     done = lambda r: (r / "refer" / "multiple" / "test_expressions.json").is_file()  # noqa: E731
     if done(root):
         return root
-    tmp = staging_dir(root)
-    order = np.random.default_rng(seed).permutation(scenes)
-    jobs = [_SceneJob(k, seed, scene_split(int(order[k]), scenes), min_objects, max_objects, sentences_per_object, str(tmp))
-            for k in range(scenes)]
-    for item in CATALOGUE:  # simplify and cache meshes once, before workers race for them
-        if item.ycb_id:
-            cached_mesh_files(item)
-    results = [r for r in map_scenes(_render_scene, jobs, workers, "synthetic OCID-VLG", progress) if r is not None]
-    write_class_dict(tmp / CLASS_DICT_FILE)
-    all_objects = [o for s in results for o in s["objects"]]
-    held = {"novel-instances": ("target", _held_out([o["target"] for o in all_objects], seed)),
-            "novel-classes": ("class", _held_out([o["class"] for o in all_objects], seed))}
-    samples: dict[str, dict[str, list]] = {v: {s: [] for s in SPLITS} for v in VERSIONS}
-    question_index = 0
-    for scene in results:  # indices assigned in scene order: deterministic for a seed
-        for obj in scene["objects"]:
-            for k, (text, kind) in enumerate(obj["expressions"]):
-                question_index += 1
-                item = {"image_filename": scene["image_filename"], "box": obj["box"], "grasps": obj["grasps"],
-                        "answer": obj["answer"], "target": obj["target"], "class": obj["class"], "question": text,
-                        "program": [{"type": kind}], "question_index": question_index}
-                samples["multiple"][scene["split"]].append(item)
-                if k == 0:
-                    samples["unique"][scene["split"]].append(item)
-                for version, (field, names) in held.items():
-                    novel = obj[field] in names
-                    if (scene["split"] == "train") != novel:  # train: seen only; val/test: novel only
-                        samples[version][scene["split"]].append(item)
-    for version in VERSIONS:
-        out = tmp / "refer" / version
-        out.mkdir(parents=True)
-        for split in SPLITS:
-            info = {"description": "groundgrasp synthetic OCID-VLG", "version": version, "split": split}
-            (out / f"{split}_expressions.json").write_text(json.dumps({"info": info, "data": samples[version][split]}))
-    settings = {"generator_version": GENERATOR_VERSION, "scenes": scenes, "seed": seed, "min_objects": min_objects,
-                "max_objects": max_objects, "sentences_per_object": sentences_per_object}
-    return publish(tmp, root, done, settings)
+    with staging_dir(root) as tmp:
+        order = np.random.default_rng(seed).permutation(scenes)
+        jobs = [_SceneJob(k, seed, scene_split(int(order[k]), scenes), min_objects, max_objects, sentences_per_object, str(tmp))
+                for k in range(scenes)]
+        for item in CATALOGUE:  # simplify and cache meshes once, before workers race for them
+            if item.ycb_id:
+                cached_mesh_files(item)
+        results = [r for r in map_scenes(_render_scene, jobs, workers, "synthetic OCID-VLG", progress) if r is not None]
+        write_class_dict(tmp / CLASS_DICT_FILE)
+        all_objects = [o for s in results for o in s["objects"]]
+        held = {"novel-instances": ("target", _held_out([o["target"] for o in all_objects], seed)),
+                "novel-classes": ("class", _held_out([o["class"] for o in all_objects], seed))}
+        samples: dict[str, dict[str, list]] = {v: {s: [] for s in SPLITS} for v in VERSIONS}
+        question_index = 0
+        for scene in results:  # indices assigned in scene order: deterministic for a seed
+            for obj in scene["objects"]:
+                for k, (text, kind) in enumerate(obj["expressions"]):
+                    question_index += 1
+                    item = {"image_filename": scene["image_filename"], "box": obj["box"], "grasps": obj["grasps"],
+                            "answer": obj["answer"], "target": obj["target"], "class": obj["class"], "question": text,
+                            "program": [{"type": kind}], "question_index": question_index}
+                    samples["multiple"][scene["split"]].append(item)
+                    if k == 0:
+                        samples["unique"][scene["split"]].append(item)
+                    for version, (field, names) in held.items():
+                        novel = obj[field] in names
+                        if (scene["split"] == "train") != novel:  # train: seen only; val/test: novel only
+                            samples[version][scene["split"]].append(item)
+        for version in VERSIONS:
+            out = tmp / "refer" / version
+            out.mkdir(parents=True)
+            for split in SPLITS:
+                info = {"description": "groundgrasp synthetic OCID-VLG", "version": version, "split": split}
+                (out / f"{split}_expressions.json").write_text(json.dumps({"info": info, "data": samples[version][split]}))
+        settings = {"generator_version": GENERATOR_VERSION, "scenes": scenes, "seed": seed, "min_objects": min_objects,
+                    "max_objects": max_objects, "sentences_per_object": sentences_per_object}
+        return publish(tmp, root, done, settings)
 
 
 def main() -> None:

@@ -119,46 +119,46 @@ def generate_synthetic_refer(
     root = Path(root)
     if (root / dataset / "refs(unc).p").is_file():
         return root
-    tmp = staging_dir(root)
-    (tmp / "images" / "train2014").mkdir(parents=True)
-    (tmp / dataset).mkdir(parents=True)
-    # Splits by scene: a fixed permutation so that every split sees a mix of scene sizes.
-    order = np.random.default_rng(seed).permutation(scenes)
-    jobs = [_SceneJob(k, seed, scene_split(int(order[k]), scenes), width, height, min_objects, max_objects,
-                      sentences_per_ref, str(tmp / "images" / "train2014")) for k in range(scenes)]
-    categories = [{"id": i + 1, "name": it.name, "supercategory": it.group} for i, it in enumerate(CATALOGUE)]
-    cat_id = {it.name: i + 1 for i, it in enumerate(CATALOGUE)}
-    for item in CATALOGUE:  # simplify and cache meshes once, before workers race for them
-        if item.ycb_id:
-            cached_mesh_files(item)
-    images, annotations, refs = [], [], []
-    ann_id = ref_id = sent_id = 0
-    results = map_scenes(_render_scene, jobs, workers, f"synthetic {dataset}", progress)
-    for scene in results:  # ids are assigned in scene order: deterministic for a seed
-        if scene is None:
-            continue
-        images.append({"id": scene["image_id"], "file_name": scene["file_name"], "height": height, "width": width})
-        for obj in scene["objects"]:
-            ann_id += 1
-            annotations.append({"id": ann_id, "image_id": scene["image_id"], "category_id": cat_id[obj["name"]],
-                                "segmentation": obj["polygons"], "area": obj["area"], "bbox": obj["bbox"], "iscrowd": 0})
-            if not obj["expressions"]:
+    with staging_dir(root) as tmp:
+        (tmp / "images" / "train2014").mkdir(parents=True)
+        (tmp / dataset).mkdir(parents=True)
+        # Splits by scene: a fixed permutation so that every split sees a mix of scene sizes.
+        order = np.random.default_rng(seed).permutation(scenes)
+        jobs = [_SceneJob(k, seed, scene_split(int(order[k]), scenes), width, height, min_objects, max_objects,
+                          sentences_per_ref, str(tmp / "images" / "train2014")) for k in range(scenes)]
+        categories = [{"id": i + 1, "name": it.name, "supercategory": it.group} for i, it in enumerate(CATALOGUE)]
+        cat_id = {it.name: i + 1 for i, it in enumerate(CATALOGUE)}
+        for item in CATALOGUE:  # simplify and cache meshes once, before workers race for them
+            if item.ycb_id:
+                cached_mesh_files(item)
+        images, annotations, refs = [], [], []
+        ann_id = ref_id = sent_id = 0
+        results = map_scenes(_render_scene, jobs, workers, f"synthetic {dataset}", progress)
+        for scene in results:  # ids are assigned in scene order: deterministic for a seed
+            if scene is None:
                 continue
-            sentences = []
-            for text, kind in obj["expressions"]:
-                sent_id += 1
-                sentences.append({"sent": text, "raw": text, "tokens": text.split(), "sent_id": sent_id, "kind": kind})
-            ref_id += 1
-            refs.append({"ref_id": ref_id, "ann_id": ann_id, "image_id": scene["image_id"], "split": obj["split"],
-                         "category_id": cat_id[obj["name"]], "file_name": scene["file_name"], "sentences": sentences,
-                         "sent_ids": [s["sent_id"] for s in sentences]})
-    with open(tmp / dataset / "instances.json", "w") as f:
-        json.dump({"images": images, "annotations": annotations, "categories": categories}, f)
-    with open(tmp / dataset / "refs(unc).p", "wb") as f:
-        pickle.dump(refs, f)
-    settings = {"generator_version": GENERATOR_VERSION, "scenes": scenes, "seed": seed, "width": width, "height": height, "min_objects": min_objects,
-                "max_objects": max_objects, "sentences_per_ref": sentences_per_ref}
-    return publish(tmp, root, lambda r: (r / dataset / "refs(unc).p").is_file(), settings)
+            images.append({"id": scene["image_id"], "file_name": scene["file_name"], "height": height, "width": width})
+            for obj in scene["objects"]:
+                ann_id += 1
+                annotations.append({"id": ann_id, "image_id": scene["image_id"], "category_id": cat_id[obj["name"]],
+                                    "segmentation": obj["polygons"], "area": obj["area"], "bbox": obj["bbox"], "iscrowd": 0})
+                if not obj["expressions"]:
+                    continue
+                sentences = []
+                for text, kind in obj["expressions"]:
+                    sent_id += 1
+                    sentences.append({"sent": text, "raw": text, "tokens": text.split(), "sent_id": sent_id, "kind": kind})
+                ref_id += 1
+                refs.append({"ref_id": ref_id, "ann_id": ann_id, "image_id": scene["image_id"], "split": obj["split"],
+                             "category_id": cat_id[obj["name"]], "file_name": scene["file_name"], "sentences": sentences,
+                             "sent_ids": [s["sent_id"] for s in sentences]})
+        with open(tmp / dataset / "instances.json", "w") as f:
+            json.dump({"images": images, "annotations": annotations, "categories": categories}, f)
+        with open(tmp / dataset / "refs(unc).p", "wb") as f:
+            pickle.dump(refs, f)
+        settings = {"generator_version": GENERATOR_VERSION, "scenes": scenes, "seed": seed, "width": width, "height": height, "min_objects": min_objects,
+                    "max_objects": max_objects, "sentences_per_ref": sentences_per_ref}
+        return publish(tmp, root, lambda r: (r / dataset / "refs(unc).p").is_file(), settings)
 
 
 def main() -> None:

@@ -106,14 +106,15 @@ class ETRGA(GroundingModel):
         decoder_ffn_dim: int = 512,
         decoder_dropout: float = 0.1,
         dice_weight: float = 0.1,
+        grasp_weight: float = 1.0,
     ):
         backbone = {**backbone, "use_depth": bool(depth)}
         super().__init__(backbone)
         self.config.update(depth=bool(depth), depth_weights=depth_weights, dim=dim, decoder_layers=decoder_layers,
                            decoder_heads=decoder_heads, decoder_ffn_dim=decoder_ffn_dim,
-                           decoder_dropout=decoder_dropout, dice_weight=dice_weight)
+                           decoder_dropout=decoder_dropout, dice_weight=dice_weight, grasp_weight=grasp_weight)
         self.use_depth = bool(depth)
-        self.dice_weight = dice_weight
+        self.dice_weight, self.grasp_weight = dice_weight, grasp_weight
         shapes = self.backbone.output_shapes()
         self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
         self.fusion = PixelSentenceFusion(shapes, dim)
@@ -134,8 +135,9 @@ class ETRGA(GroundingModel):
         return GraspSynthesisOutput(mask, torch.cat([quality, sin, cos, width], dim=1), fc)
 
     def loss(self, out: GraspSynthesisOutput, batch: dict) -> torch.Tensor:
-        """BCE + 0.1 Dice on the mask, smooth-L1 (weight 1) on each grasp map, as the release."""
+        """BCE + 0.1 Dice on the mask, smooth-L1 (weight 1) on each grasp map, as the release
+        (`dice_weight`, `grasp_weight` change the two weights)."""
         logits, mask = out.logits.float(), batch["mask"]
         loss = F.binary_cross_entropy_with_logits(logits, mask) + self.dice_weight * dice_loss(logits, mask)
         pred, target = out.grasp.float(), batch["grasp_maps"]
-        return loss + F.smooth_l1_loss(pred, target, reduction="none").mean(dim=(0, 2, 3)).sum()
+        return loss + self.grasp_weight * F.smooth_l1_loss(pred, target, reduction="none").mean(dim=(0, 2, 3)).sum()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 from typing import Any
 
 import cv2
@@ -26,6 +27,21 @@ def unletterbox_maps(maps: torch.Tensor, inverse: torch.Tensor, sizes) -> list[n
                               flags=cv2.INTER_CUBIC, borderValue=0.0)
         out.append(back.reshape(int(h), int(w), -1).transpose(2, 0, 1))
     return out
+
+
+def _rng_state() -> dict[str, Any]:
+    """torch, numpy and Python random states as plain tensors, lists and tuples (weights_only-safe)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "numpy": [kind, keys.tolist(), pos, has_gauss, gauss],
+            "python": random.getstate()}
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+    version, internal, gauss_next = state["python"]
+    random.setstate((version, tuple(internal), gauss_next))
 
 
 class GroundingTask(L.LightningModule):
@@ -171,6 +187,9 @@ class GroundingTask(L.LightningModule):
             "backbone_identity": self.model.identity.to_dict(),
             "model_config": self.model.config,
             "backbone_buffers": sorted(keep),
+            # random states (dropout, sentence draws), so that a resumed run continues exactly as an
+            # uninterrupted one would (data order is fixed by the samplers' seed and epoch)
+            "rng": _rng_state(),
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -180,6 +199,8 @@ class GroundingTask(L.LightningModule):
 
             raise CheckpointError("not a groundgrasp checkpoint (no 'groundgrasp' record)")
         check_identity(self.model.identity, meta["backbone_identity"], "checkpoint")
+        if "rng" in meta:
+            _set_rng_state(meta["rng"])
         # Complete the adapter-only state with this model's own frozen CLIP, so that Lightning's
         # strict load still catches any missing or unexpected trainable key.
         state = checkpoint["state_dict"]

@@ -103,7 +103,15 @@ def build_module(cfg: DictConfig) -> GroundingTask:
 
 
 def build_datamodule(cfg: DictConfig):
-    return hydra.utils.instantiate(cfg.data, image_size=cfg.backbone.image_size, context_length=cfg.backbone.context_length)
+    data = cfg.data
+    smoke = cfg.get("smoke_data")
+    if smoke is not None:  # debug=smoke: the generated dataset of the task's format, same loaders
+        if cfg.task.name not in smoke:
+            raise ValueError(f"debug=smoke has no generated dataset for task={cfg.task.name}")
+        log.warning("debug=smoke: using the generated %s dataset instead of data=%s", cfg.task.name, cfg.data.get("_target_"))
+        data = smoke[cfg.task.name]
+    return hydra.utils.instantiate(data, image_size=cfg.backbone.image_size, context_length=cfg.backbone.context_length,
+                                   seed=int(cfg.get("seed", 0)))
 
 
 def resolve_ckpt_path(ckpt: str | None, out: Path) -> str | None:
@@ -115,6 +123,13 @@ def resolve_ckpt_path(ckpt: str | None, out: Path) -> str | None:
             raise CheckpointError(f"ckpt_path=last but {path} does not exist; pass the run folder's checkpoint path")
         return str(path)
     return str(ckpt)
+
+
+def is_rank_zero() -> bool:
+    """The process that writes run files (rank 0 of a DDP job; from the launcher's environment)."""
+    from lightning.pytorch.utilities import rank_zero_only
+
+    return getattr(rank_zero_only, "rank", 0) == 0
 
 
 def _metrics_to_floats(d: dict[str, Any]) -> dict[str, float]:
@@ -131,7 +146,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), out)
     if ckpt_path:
         validate_checkpoint_file(ckpt_path, module.model.identity)  # before any training starts
-    write_run_record(out, cfg, module)
+    if is_rank_zero():
+        write_run_record(out, cfg, module)
     loggers = _loggers(cfg)
     callbacks = [c for c in _callbacks(cfg) if loggers or not isinstance(c, L.pytorch.callbacks.LearningRateMonitor)]
     trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False,
@@ -142,7 +158,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
         best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
         results = run_test(trainer, module, datamodule, best or None, out)
         metrics.update({f"test/{split}/{k}": v for split, r in results.items() for k, v in r.items()})
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if trainer.is_global_zero:
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics, {"trainer": trainer, "module": module, "datamodule": datamodule, "output_dir": out}
 
 
@@ -153,10 +170,10 @@ def run_test(trainer: L.Trainer, module: GroundingTask, datamodule, ckpt_path: s
     datamodule.setup("test")
     splits = list(datamodule.test_sets)
     trainer.test(module, datamodule=datamodule, ckpt_path=ckpt_path, verbose=False)
-    results = {split: module.test_results[i] for i, split in enumerate(splits)}
-    table = format_res_table(results)
-    print(table, flush=True)
-    (out / "test_metrics.json").write_text(json.dumps({"checkpoint": ckpt_path, "splits": results}, indent=2))
+    results = {split: module.test_results[i] for i, split in enumerate(splits)}  # synchronised over ranks
+    if trainer.is_global_zero:
+        print(format_res_table(results), flush=True)
+        (out / "test_metrics.json").write_text(json.dumps({"checkpoint": ckpt_path, "splits": results}, indent=2))
     return results
 
 
@@ -174,7 +191,7 @@ def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     datamodule = build_datamodule(cfg)
     if cfg.get("splits"):
         datamodule.test_splits = list(cfg.splits)
-    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, logger=False, default_root_dir=str(out))
+    trainer: L.Trainer = hydra.utils.instantiate(cfg.trainer, logger=False, default_root_dir=str(out), callbacks=[])
     results = run_test(trainer, module, datamodule, str(cfg.ckpt_path), out)
     return results, {"trainer": trainer, "module": module, "output_dir": out}
 

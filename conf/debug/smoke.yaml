@@ -1,0 +1,32 @@
+# @package _global_
+# Any experiment end to end on this CPU in well under a minute, to check that it composes and runs:
+#   python src/train.py -m 'experiment=glob(*)' debug=smoke
+# Random weights (no download), 128 px, one process, two batches of everything, and the
+# generated dataset of the experiment's format (synthetic RES or OCID-VLG, 16 scenes) read by the
+# same loaders in place of the real one (training reads `smoke_data.<task>` when it is set).
+defaults:
+  - fast
+  - /data@smoke_data.res: synthetic_res
+  - /data@smoke_data.rgs: synthetic_ocid_vlg
+
+backbone:
+  weights: null
+  image_size: 128
+trainer:
+  accelerator: cpu
+  devices: 1
+  num_nodes: 1
+  strategy: auto
+  precision: 32-true
+  max_time: null
+smoke_data:
+  res:
+    root: ${paths.data_dir}/smoke/synthetic_res
+    synthetic: {scenes: 16}
+    batch_size: 2
+    eval_batch_size: 4
+  rgs:
+    root: ${paths.data_dir}/smoke/synthetic_ocid_vlg
+    synthetic: {scenes: 16}
+    batch_size: 2
+    eval_batch_size: 4
