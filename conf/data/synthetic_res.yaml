@@ -11,7 +11,7 @@ batch_size: 8
 eval_batch_size: 16
 num_workers: 0
 synthetic:            # how to generate it when it is missing
-  scenes: 400
+  scenes: 800         # the quickstart's size: one cached dataset serves both
   seed: 0
   width: 320
   height: 240

@@ -166,7 +166,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description="Generate the synthetic RES dataset in the refer layout")
     ap.add_argument("--root", default="data/synthetic_res")
-    ap.add_argument("--scenes", type=int, default=400)
+    ap.add_argument("--scenes", type=int, default=800)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
