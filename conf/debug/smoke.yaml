@@ -12,7 +12,10 @@ defaults:
 backbone:
   weights: null
   image_size: 128
+callbacks:
+  checkpoint: null        # no checkpoints: RN50-size ones are ~0.4 GB each, times every experiment
 trainer:
+  enable_checkpointing: false
   accelerator: cpu
   devices: 1
   num_nodes: 1

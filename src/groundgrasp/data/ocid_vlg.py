@@ -97,7 +97,7 @@ def letterbox_grasp_maps(rects: np.ndarray, height: int, width: int, size: int) 
 
     Drawn directly in the letterboxed frame (rectangles and σ scaled, width values kept in
     original pixels): the release draws at the original size and warps the maps, which gives
-    the same maps up to resampling (tests/test_etrg.py) at a tenth of the cost at 416 px."""
+    the same maps up to resampling (tests/test_etrg.py), drawn on S x S pixels instead of 640 x 480."""
     fwd, _ = letterbox_matrix(height, width, size)
     scale = fwd[0, 0]
     framed = np.asarray(rects, dtype=np.float64).reshape(-1, 5).copy()
