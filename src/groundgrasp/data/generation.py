@@ -11,10 +11,15 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
+
+from ..sim.language import Referent, grid_cell
+from ..sim.scene import Camera, SceneObject, TabletopWorld
 
 GENERATION_RECORD = "generation.json"  # the settings a cached dataset was made with
 
@@ -82,3 +87,52 @@ def publish(tmp: Path, root: Path, complete: Callable[[Path], bool], settings: d
         shutil.rmtree(root)
     os.replace(tmp, root)
     return root
+
+
+def scene_split(index: int, n: int) -> str:
+    """Train / val / test for the scene at `index` of a fixed permutation of `n`: 70 / 10 / 20%."""
+    frac = index / max(n, 1)
+    return "train" if frac < 0.7 else "val" if frac < 0.8 else "test"
+
+
+_WORLD: TabletopWorld | None = None  # one physics world per worker process, reused across scenes
+
+
+@dataclass
+class RenderedScene:
+    rng: np.random.Generator  # the scene's own generator, for what the caller draws next
+    objects: list[SceneObject]
+    rgb: np.ndarray
+    depth: np.ndarray
+    seg: np.ndarray
+    masks: list[np.ndarray]
+
+
+def render_visible_scene(seed: int, index: int, min_objects: int, max_objects: int, cam: Camera,
+                         min_visible_pixels: int, tries: int = 10) -> RenderedScene | None:
+    """Drop and render scene `index` until every object shows at least `min_visible_pixels`;
+    None if it stays occluded. Each scene draws from its own generator seeded by (seed, index), so
+    a dataset is the same whatever the number of worker processes."""
+    global _WORLD
+    if _WORLD is None:
+        _WORLD = TabletopWorld()
+    _WORLD.reset()
+    rng = np.random.default_rng([seed, index])
+    n_obj = int(rng.integers(min_objects, max_objects + 1))
+    for _attempt in range(tries):
+        objects = _WORLD.new_scene(rng, n_obj)
+        rgb, depth, seg = _WORLD.render(cam)
+        masks = [(seg == o.body) for o in objects]
+        if all(m.sum() >= min_visible_pixels for m in masks):
+            return RenderedScene(rng, objects, rgb, depth, seg, masks)
+    return None
+
+
+def scene_referents(scene: RenderedScene, cam: Camera) -> list[Referent]:
+    """What language can say about each object, from where its mask appears in the view."""
+    out = []
+    for i, (o, m) in enumerate(zip(scene.objects, scene.masks)):
+        ys, xs = np.nonzero(m)
+        cx, cy = float(xs.mean()), float(ys.mean())
+        out.append(Referent(i, o.item.name, o.colour, o.item.shape, (cx, cy), grid_cell(cx, cy, cam.width, cam.height)))
+    return out

@@ -27,10 +27,17 @@ import numpy as np
 
 from ..grasp import rectangle_corners
 from ..sim.catalogue import CATALOGUE, cached_mesh_files
-from ..sim.language import Referent, choose_expressions, grid_cell
-from ..sim.scene import Camera, TabletopWorld
+from ..sim.language import choose_expressions
+from ..sim.scene import Camera
 from .generation import check_cached_settings as _check_cached_settings
-from .generation import map_scenes, publish, staging_dir
+from .generation import (
+    map_scenes,
+    publish,
+    render_visible_scene,
+    scene_referents,
+    scene_split,
+    staging_dir,
+)
 
 GENERATOR_VERSION = 1
 VERSIONS = ("multiple", "unique", "novel-instances", "novel-classes")
@@ -154,11 +161,6 @@ def mask_grasps(mask: np.ndarray, depth: np.ndarray, rng: np.random.Generator, f
     return rectangle_corners(rects)
 
 
-def scene_split(index: int, n: int) -> str:
-    frac = index / max(n, 1)
-    return "train" if frac < 0.7 else "val" if frac < 0.8 else "test"
-
-
 @dataclass
 class _SceneJob:
     index: int
@@ -170,27 +172,14 @@ class _SceneJob:
     root: str
 
 
-_WORLD: TabletopWorld | None = None  # one physics world per worker process
-
-
 def _render_scene(job: _SceneJob) -> dict | None:
     """Build, render and annotate one scene; its files go straight to disk."""
-    global _WORLD
-    if _WORLD is None:
-        _WORLD = TabletopWorld()
-    _WORLD.reset()
-    rng = np.random.default_rng([job.seed, job.index])
-    n_obj = int(rng.integers(job.min_objects, job.max_objects + 1))
     cam = OCID_CAMERA
-    for _attempt in range(10):
-        objects = _WORLD.new_scene(rng, n_obj)
-        rgb, depth, seg = _WORLD.render(cam)
-        masks = [(seg == o.body) for o in objects]
-        if all(m.sum() >= MIN_VISIBLE_PIXELS for m in masks):
-            break
-    else:
+    scene = render_visible_scene(job.seed, job.index, job.min_objects, job.max_objects, cam, MIN_VISIBLE_PIXELS)
+    if scene is None:
         return None
-    depth = np.where(seg < 0, 0.0, depth)  # no surface there: a real sensor reports no return (0)
+    rng, objects, rgb, seg, masks = scene.rng, scene.objects, scene.rgb, scene.seg, scene.masks
+    depth = np.where(seg < 0, 0.0, scene.depth)  # no surface there: a real sensor reports no return (0)
     seq = f"synthetic/table/top/seq{job.index // 20:03d}"
     img_name = f"result_{job.index:05d}.png"
     base = Path(job.root) / seq
@@ -202,11 +191,7 @@ def _render_scene(job: _SceneJob) -> dict | None:
     cv2.imwrite(str(base / "rgb" / img_name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(base / "depth" / img_name), np.clip(np.round(depth * 1000), 0, 65535).astype(np.uint16))
     cv2.imwrite(str(base / "seg_mask_instances_combi" / img_name), instances)
-    referents = []
-    for i, (o, m) in enumerate(zip(objects, masks)):
-        ys, xs = np.nonzero(m)
-        cx, cy = float(xs.mean()), float(ys.mean())
-        referents.append(Referent(i, o.item.name, o.colour, o.item.shape, (cx, cy), grid_cell(cx, cy, cam.width, cam.height)))
+    referents = scene_referents(scene, cam)
     objs = []
     for i, (o, m, r) in enumerate(zip(objects, masks, referents)):
         grasps = mask_grasps(m, depth, rng, focal_length_px(cam))

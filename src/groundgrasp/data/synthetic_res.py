@@ -21,10 +21,17 @@ import cv2
 import numpy as np
 
 from ..sim.catalogue import CATALOGUE, cached_mesh_files
-from ..sim.language import Referent, choose_expressions, grid_cell
-from ..sim.scene import Camera, TabletopWorld
+from ..sim.language import choose_expressions
+from ..sim.scene import Camera
 from .generation import check_cached_settings as _check_cached_settings
-from .generation import map_scenes, publish, staging_dir
+from .generation import (
+    map_scenes,
+    publish,
+    render_visible_scene,
+    scene_referents,
+    scene_split,
+    staging_dir,
+)
 
 MIN_VISIBLE_PIXELS = 60
 GENERATOR_VERSION = 3  # bump when scenes, camera or templates change, so that old caches are refused
@@ -37,11 +44,6 @@ def check_cached_settings(root: Path, **settings) -> None:
 def mask_to_polygons(mask: np.ndarray) -> list[list[float]]:
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     return [c.reshape(-1).astype(float).tolist() for c in contours if len(c) >= 3]
-
-
-def scene_split(index: int, n: int) -> str:
-    frac = index / max(n, 1)
-    return "train" if frac < 0.7 else "val" if frac < 0.8 else "test"
 
 
 @dataclass
@@ -57,38 +59,17 @@ class _SceneJob:
     image_dir: str
 
 
-_WORLD: TabletopWorld | None = None  # one physics world per worker process, reused across scenes
-
-
 def _render_scene(job: _SceneJob) -> dict | None:
-    """Build, render and describe one scene; its image goes straight to disk.
-
-    Every scene draws from its own generator seeded by (seed, index), so the dataset is the same
-    whatever the number of worker processes.
-    """
-    global _WORLD
-    if _WORLD is None:
-        _WORLD = TabletopWorld()
-    _WORLD.reset()
-    rng = np.random.default_rng([job.seed, job.index])
-    n_obj = int(rng.integers(job.min_objects, job.max_objects + 1))
+    """Build, render and describe one scene; its image goes straight to disk."""
     cam = Camera(job.width, job.height)
-    for _attempt in range(10):
-        objects = _WORLD.new_scene(rng, n_obj)
-        rgb, _depth, seg = _WORLD.render(cam)
-        masks = [(seg == o.body) for o in objects]
-        if all(m.sum() >= MIN_VISIBLE_PIXELS for m in masks):
-            break
-    else:
+    scene = render_visible_scene(job.seed, job.index, job.min_objects, job.max_objects, cam, MIN_VISIBLE_PIXELS)
+    if scene is None:
         return None  # persistently occluded objects: skip the scene
+    rng, objects, rgb, masks = scene.rng, scene.objects, scene.rgb, scene.masks
     image_id = job.index + 1
     file_name = f"COCO_train2014_{image_id:012d}.jpg"
     cv2.imwrite(str(Path(job.image_dir) / file_name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
-    referents = []
-    for i, (o, m) in enumerate(zip(objects, masks)):
-        ys, xs = np.nonzero(m)
-        cx, cy = float(xs.mean()), float(ys.mean())
-        referents.append(Referent(i, o.item.name, o.colour, o.item.shape, (cx, cy), grid_cell(cx, cy, job.width, job.height)))
+    referents = scene_referents(scene, cam)
     objs = []
     for o, m, r in zip(objects, masks, referents):
         polys = mask_to_polygons(m)

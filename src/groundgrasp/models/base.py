@@ -7,6 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..modules.decoder import DynamicKernelProjector, PixelSentenceFusion, PixelWordsDecoder
 from ..modules.vl_adapter import AdaptedBackbone
 
 BACKBONE_PREFIX = "backbone.clip."
@@ -60,6 +61,21 @@ class GroundingModel(nn.Module):
     def trainable_state_dict(self) -> dict[str, torch.Tensor]:
         keep = {BACKBONE_PREFIX + n for n in self.backbone.persistent_backbone_buffers()}
         return {k: v for k, v in self.state_dict().items() if not k.startswith(BACKBONE_PREFIX) or k in keep}
+
+    # -- the decoder the heads share: pixel-sentence fusion, pixel-words decoder, projector -------
+    def _build_decoder(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float, num_maps: int) -> None:
+        self.config.update(dim=dim, decoder_layers=layers, decoder_heads=heads, decoder_ffn_dim=ffn_dim,
+                           decoder_dropout=dropout)
+        shapes = self.backbone.output_shapes()
+        self.fusion = PixelSentenceFusion(shapes, dim)
+        self.decoder = PixelWordsDecoder(shapes.word_dim, dim, layers, heads, ffn_dim, dropout)
+        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=num_maps)
+
+    def _decode(self, feats) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone features -> ((B, num_maps, H/4, W/4) logits, f_c)."""
+        fused = self.fusion(feats.levels, feats.sentence)
+        fc = self.decoder(fused, feats.words, feats.pad_mask)
+        return self.projector(fc, feats.sentence), fc
 
     def forward(self, image, tokens, depth=None):  # the bare backbone, for task="backbone"
         return self.backbone(image, tokens)

@@ -8,12 +8,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from ..modules.decoder import (
-    DynamicKernelProjector,
-    PixelSentenceFusion,
-    PixelWordsDecoder,
-    dice_loss,
-)
+from ..modules.decoder import dice_loss
 from .base import GroundingModel
 
 
@@ -40,19 +35,12 @@ class ETOG(GroundingModel):
         super().__init__(backbone)
         if loss not in ("bce_dice", "bce"):
             raise ValueError(f"model.loss must be 'bce_dice' (the release) or 'bce' (the paper), got {loss!r}")
-        self.config.update(dim=dim, decoder_layers=decoder_layers, decoder_heads=decoder_heads,
-                           decoder_ffn_dim=decoder_ffn_dim, decoder_dropout=decoder_dropout, loss=loss)
+        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=1)
+        self.config.update(loss=loss)
         self.loss_kind = loss
-        shapes = self.backbone.output_shapes()
-        self.fusion = PixelSentenceFusion(shapes, dim)
-        self.decoder = PixelWordsDecoder(shapes.word_dim, dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout)
-        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=1)
 
     def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth=None) -> SegmentationOutput:
-        feats = self.backbone(image, tokens)
-        fused = self.fusion(feats.levels, feats.sentence)
-        fc = self.decoder(fused, feats.words, feats.pad_mask)
-        logits = self.projector(fc, feats.sentence)
+        logits, fc = self._decode(self.backbone(image, tokens))
         logits = F.interpolate(logits, size=image.shape[-2:], mode="bilinear", align_corners=True)
         return SegmentationOutput(logits, fc)
 

@@ -14,12 +14,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
-from ..modules.decoder import (
-    DynamicKernelProjector,
-    PixelSentenceFusion,
-    PixelWordsDecoder,
-    dice_loss,
-)
+from ..modules.decoder import dice_loss
 from .base import GroundingModel
 
 log = logging.getLogger(__name__)
@@ -110,16 +105,11 @@ class ETRGA(GroundingModel):
     ):
         backbone = {**backbone, "use_depth": bool(depth)}
         super().__init__(backbone)
-        self.config.update(depth=bool(depth), depth_weights=depth_weights, dim=dim, decoder_layers=decoder_layers,
-                           decoder_heads=decoder_heads, decoder_ffn_dim=decoder_ffn_dim,
-                           decoder_dropout=decoder_dropout, dice_weight=dice_weight, grasp_weight=grasp_weight)
+        self.config.update(depth=bool(depth), depth_weights=depth_weights, dice_weight=dice_weight, grasp_weight=grasp_weight)
         self.use_depth = bool(depth)
         self.dice_weight, self.grasp_weight = dice_weight, grasp_weight
-        shapes = self.backbone.output_shapes()
         self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
-        self.fusion = PixelSentenceFusion(shapes, dim)
-        self.decoder = PixelWordsDecoder(shapes.word_dim, dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout)
-        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=len(PROJECTOR_MAPS))
+        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=len(PROJECTOR_MAPS))
 
     def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None = None) -> GraspSynthesisOutput:
         depth_tokens = None
@@ -127,10 +117,8 @@ class ETRGA(GroundingModel):
             if depth is None:
                 raise ValueError("this ETRG-A model fuses depth (model.depth=true): pass a (B, 1, H, W) depth map")
             depth_tokens = self.depth_encoder(depth.to(image.dtype))
-        feats = self.backbone(image, tokens, depth_tokens)
-        fused = self.fusion(feats.levels, feats.sentence)
-        fc = self.decoder(fused, feats.words, feats.pad_mask)
-        maps = F.interpolate(self.projector(fc, feats.sentence), size=image.shape[-2:], mode="bilinear")
+        maps, fc = self._decode(self.backbone(image, tokens, depth_tokens))
+        maps = F.interpolate(maps, size=image.shape[-2:], mode="bilinear")
         mask, quality, width, sin, cos = maps.split(1, dim=1)
         return GraspSynthesisOutput(mask, torch.cat([quality, sin, cos, width], dim=1), fc)
 
