@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from .models import ETOG, ETRGA, GroundingModel
+from .models import ETOG, ETRGA, ETRGB, GroundingModel
 
-MODELS: dict[str, type[GroundingModel]] = {"backbone": GroundingModel, "res": ETOG, "rgs": ETRGA}
+MODELS: dict[str, type[GroundingModel]] = {"backbone": GroundingModel, "res": ETOG, "rgs": ETRGA, "rga": ETRGB}
 BACKBONE_KEYS = {
     "image_size", "context_length", "adapter_dim", "adapter_heads", "adapter_ffn_dim", "adapter_dropout",
     "text_fusion_layers", "visual_fusion_layers", "train_position_embeddings", "batchnorm", "use_depth", "random_seed",

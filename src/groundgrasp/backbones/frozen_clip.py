@@ -7,6 +7,8 @@ and then with a loud warning.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import logging
 import os
@@ -223,6 +225,35 @@ def _resolve_openai(spec: BackboneSpec) -> tuple[dict[str, torch.Tensor], str]:
     )
 
 
+# CLIPs that load_clip hands out again instead of building a new one (see `reuse_clip`)
+_REUSABLE: contextvars.ContextVar[tuple[tuple[nn.Module, BackboneIdentity], ...]] = contextvars.ContextVar("reusable_clips", default=())
+
+
+@contextlib.contextmanager
+def reuse_clip(clip: nn.Module, identity: BackboneIdentity):
+    """Within this context, models asking for the same CLIP (architecture, weights, and for a
+    ViT its image size) get `clip` itself: several adapters then share one frozen backbone.
+    Context length does not matter: the text position embedding is sliced at run time."""
+    token = _REUSABLE.set(_REUSABLE.get() + ((clip, identity),))
+    try:
+        yield
+    finally:
+        _REUSABLE.reset(token)
+
+
+def _reusable(spec: BackboneSpec, weights: str | None, image_size: int, random_seed: int):
+    source = weights if weights in (None, "openai") else str(Path(weights).expanduser().resolve())
+    for clip, ident in _REUSABLE.get():
+        if ident.arch != spec.name or ident.weights != source:
+            continue
+        if weights is None and ident.random_seed != random_seed:
+            continue
+        if spec.kind == "vit" and ident.image_size != image_size:
+            continue  # a ViT's position embedding is resized for its image size
+        return clip, ident
+    return None
+
+
 def load_clip(
     name: str, weights: str | None, image_size: int, context_length: int, random_seed: int = 0
 ) -> tuple[nn.Module, BackboneIdentity]:
@@ -232,6 +263,12 @@ def load_clip(
     trained on a random backbone reloads onto the very same one.
     """
     spec = get_backbone_spec(name)
+    shared = _reusable(spec, weights, image_size, random_seed)
+    if shared is not None:
+        clip, ident = shared
+        if not 1 < context_length <= clip.positional_embedding.shape[0]:
+            raise ValueError(f"backbone.context_length={context_length} must be in 2..{clip.positional_embedding.shape[0]}")
+        return clip, BackboneIdentity(ident.arch, image_size, context_length, ident.weights, ident.sha256, random_seed=ident.random_seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(random_seed)
         model = build_clip(spec, image_size)

@@ -41,3 +41,16 @@ def unletterbox_probs(probs: torch.Tensor, inverse: torch.Tensor, sizes) -> list
         back = cv2.warpAffine(p, m.astype(np.float64), (int(w), int(h)), flags=cv2.INTER_CUBIC, borderValue=0.0)
         out.append(torch.from_numpy(back))
     return out
+
+
+def unletterbox_maps(maps: torch.Tensor, inverse: torch.Tensor, sizes) -> list[np.ndarray]:
+    """Warp (B, C, S, S) maps back to each image's original (h, w), cubic as the release: (C, h, w) each."""
+    out = []
+    for m, inv, (h, w) in zip(maps.detach().float().cpu().numpy(), inverse.cpu().numpy(), sizes):
+        parts = []
+        for c in range(0, m.shape[0], 4):  # OpenCV's cubic warp takes at most 4 channels at a time
+            back = cv2.warpAffine(np.ascontiguousarray(m[c:c + 4].transpose(1, 2, 0)), inv.astype(np.float64),
+                                  (int(w), int(h)), flags=cv2.INTER_CUBIC, borderValue=0.0)
+            parts.append(back.reshape(int(h), int(w), -1).transpose(2, 0, 1))
+        out.append(np.concatenate(parts, axis=0))
+    return out

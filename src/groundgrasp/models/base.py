@@ -77,5 +77,26 @@ class GroundingModel(nn.Module):
         fc = self.decoder(fused, feats.words, feats.pad_mask)
         return self.projector(fc, feats.sentence), fc
 
+    # -- sharing and using -------------------------------------------------------------------------
+    def save_pretrained(self, directory, metrics: dict[str, Any] | None = None, dtype: str = "float32", **kwargs):
+        """Write an artifact folder (adapter_config.json, adapter_model.safetensors, README.md)
+        holding only the trainable tensors; `dtype="bfloat16"` halves it."""
+        from ..hub.artifact import save_artifact
+
+        return save_artifact(self, directory, metrics=metrics, dtype=dtype, **kwargs)
+
+    def push_to_hub(self, repo_id: str, **kwargs) -> str:
+        """Save as an artifact and upload it to the Hugging Face hub (huggingface_hub)."""
+        from ..hub.artifact import push_to_hub
+
+        return push_to_hub(self, repo_id, **kwargs)
+
+    def predict(self, image, text, depth=None, **options):
+        """A `Prediction` (or a list, for a list of sentences run as one batch) in the image's
+        pixels; `options` go to `groundgrasp.inference.Predictor` (threshold, top_k, precision)."""
+        from ..inference import Predictor
+
+        return Predictor(self, **options)(image, text, depth)
+
     def forward(self, image, tokens, depth=None):  # the bare backbone, for task="backbone"
         return self.backbone(image, tokens)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import random
 from typing import Any
 
-import cv2
 import lightning as L
 import numpy as np
 import torch
@@ -13,20 +12,11 @@ from torch import nn
 
 from .. import __version__
 from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity
+from ..data.letterbox import unletterbox_maps  # noqa: F401  (re-exported: its old home)
 from ..factory import model_from_config
 from ..grasp import decode_grasps
 from ..metrics import JacquardIndex, ReferringSegmentationMetrics
 from .schedules import build_scheduler
-
-
-def unletterbox_maps(maps: torch.Tensor, inverse: torch.Tensor, sizes) -> list[np.ndarray]:
-    """Warp (B, C, S, S) maps back to each image's original (h, w), cubic as the release: (C, h, w) each."""
-    out = []
-    for m, inv, (h, w) in zip(maps.detach().float().cpu().numpy(), inverse.cpu().numpy(), sizes):
-        back = cv2.warpAffine(np.ascontiguousarray(m.transpose(1, 2, 0)), inv.astype(np.float64), (int(w), int(h)),
-                              flags=cv2.INTER_CUBIC, borderValue=0.0)
-        out.append(back.reshape(int(h), int(w), -1).transpose(2, 0, 1))
-    return out
 
 
 def _rng_state() -> dict[str, Any]:

@@ -1,0 +1,25 @@
+# Predictions for one image: python src/predict.py ckpt=ARTIFACT_OR_CKPT image=scene.png text="the red mug" [depth=depth.png]
+# Several sentences run as one batch: text='[the red mug,the apple on the left]'
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # no predict.log in the current folder
+
+ckpt: ???            # an artifact folder, a hub id (user/name), or a groundgrasp Lightning .ckpt
+image: ???           # an RGB image file
+text: ???            # a sentence or a list of sentences
+depth: null          # a depth image (uint16 millimetres or float metres), same size as the image (ETRG models)
+weights: auto        # CLIP weights: auto (those the model was trained on), openai, a file, or null (random)
+out: predictions     # folder for <image stem>.png (overlay) and <image stem>.json
+precision: fp32      # fp32 or bf16
+channels_last: false
+threshold: 0.35      # mask probability threshold
+top_k: 5             # grasps per sentence (ETRG-A)
+device: cpu
+threads: null
+
+hydra:
+  output_subdir: null     # no .hydra folder or run directory: this command writes only `out`
+  run:
+    dir: .
+  job:
+    chdir: false

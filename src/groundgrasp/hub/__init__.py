@@ -1,0 +1,1 @@
+"""Model hub: shareable adapter artifacts, official-checkpoint import."""

@@ -1,0 +1,69 @@
+"""Artifact commands.
+
+    python -m groundgrasp.hub export RUN/checkpoints/best.ckpt artifacts/etog_r50 [--bf16]
+    python -m groundgrasp.hub convert-official best_model.pth artifacts/etog_r50_official --task res
+    python -m groundgrasp.hub info artifacts/etog_r50
+    python -m groundgrasp.hub push artifacts/etog_r50 user/etog-r50
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _size(path: Path) -> str:
+    return f"{(path / 'adapter_model.safetensors').stat().st_size / 2**20:.1f} MiB"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m groundgrasp.hub", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    ex = sub.add_parser("export", help="a groundgrasp Lightning checkpoint -> an artifact folder")
+    ex.add_argument("checkpoint")
+    ex.add_argument("out")
+    ex.add_argument("--bf16", action="store_true", help="store bfloat16 tensors (half the size)")
+    ex.add_argument("--metrics", help="a JSON file of metrics to record (default: the run's test_metrics.json)")
+    co = sub.add_parser("convert-official", help="an official hjy-u/ETOG or hjy-u/ETRG-RGS .pth -> an artifact folder")
+    co.add_argument("checkpoint")
+    co.add_argument("out")
+    co.add_argument("--task", choices=["res", "rgs"], default=None, help="default: detected from the keys")
+    co.add_argument("--backbone", default=None, help="r50, r101 or vitb16 (default: detected from the shapes)")
+    co.add_argument("--bf16", action="store_true")
+    co.add_argument("--metrics", help="a JSON file of metrics to record (e.g. the paper's numbers, marked as such)")
+    info = sub.add_parser("info", help="print an artifact's config")
+    info.add_argument("artifact")
+    push = sub.add_parser("push", help="upload an artifact folder to the Hugging Face hub")
+    push.add_argument("artifact")
+    push.add_argument("repo_id")
+    push.add_argument("--private", action="store_true")
+    args = ap.parse_args(argv)
+
+    from .artifact import ArtifactError, export_checkpoint, push_to_hub, read_artifact_info
+
+    try:
+        metrics = json.loads(Path(args.metrics).read_text()) if getattr(args, "metrics", None) else None
+        if args.command == "export":
+            out = export_checkpoint(args.checkpoint, args.out, dtype="bfloat16" if args.bf16 else "float32", metrics=metrics)
+            print(f"wrote {out} ({_size(out)})")
+        elif args.command == "convert-official":
+            from .official import convert_official_checkpoint
+
+            out = convert_official_checkpoint(args.checkpoint, args.out, task=args.task, backbone=args.backbone,
+                                              dtype="bfloat16" if args.bf16 else "float32", metrics=metrics)
+            print(f"wrote {out} ({_size(out)}; the frozen CLIP was dropped)")
+        elif args.command == "info":
+            print(json.dumps(read_artifact_info(args.artifact).raw, indent=2))
+        elif args.command == "push":
+            print(push_to_hub(args.artifact, args.repo_id, private=args.private))
+    except (ArtifactError, OSError, ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

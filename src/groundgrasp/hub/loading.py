@@ -1,0 +1,41 @@
+"""`load_model`: one entry point for artifacts (folders or hub ids) and Lightning checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity, read_checkpoint
+from ..models.base import GroundingModel
+from .artifact import ArtifactError, from_pretrained
+
+
+def load_model(source: str | Path, weights: str | None = "auto", device: str | torch.device = "cpu") -> GroundingModel:
+    """An artifact folder / hub id (safetensors, never unpickled) or a groundgrasp Lightning
+    `.ckpt` (a pickle: load only checkpoints you trust; export them to artifacts to share)."""
+    path = Path(source).expanduser()
+    if path.is_file() and path.suffix == ".ckpt":
+        return _from_lightning_checkpoint(path, weights).to(device).eval()
+    return from_pretrained(source, weights=weights, device=device)
+
+
+def _from_lightning_checkpoint(path: Path, weights: str | None) -> GroundingModel:
+    from ..factory import model_from_config
+
+    ckpt = read_checkpoint(path)
+    meta = ckpt[META_KEY]
+    cfg = dict(meta["model_config"])
+    if weights == "auto":
+        weights = meta["backbone_identity"].get("weights")
+    cfg["backbone"] = {**cfg["backbone"], "weights": weights}
+    if "depth_weights" in cfg:
+        cfg["depth_weights"] = None  # trained weights follow
+    model = model_from_config(cfg)
+    check_identity(model.identity, meta["backbone_identity"], str(path))
+    state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
+    result = model.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith(CHECKPOINT_BACKBONE_PREFIX.removeprefix("model."))]
+    if missing or result.unexpected_keys:
+        raise ArtifactError(f"{path}: missing {missing[:8]}, unexpected {result.unexpected_keys[:8]}")
+    return model

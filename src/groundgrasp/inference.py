@@ -1,0 +1,235 @@
+"""Predictions from an image and sentences: `model.predict(image, text, depth=None)`.
+
+Images are letterboxed as in training, every sentence of a call runs in one batch over the same
+image, and the outputs are warped back to the image's own pixels: a mask (and its probability),
+grasp rectangles (ETRG-A) or affordance maps (ETRG-B), in a small typed result.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from .data.letterbox import letterbox_image, unletterbox_maps
+from .grasp import GraspRectangle, decode_grasps
+
+
+class InputError(ValueError):
+    """An image, depth map or sentence that cannot be used; the message names it."""
+
+
+def load_image(image: str | Path | np.ndarray | Any) -> np.ndarray:
+    """RGB uint8 (h, w, 3) from a path, an array or a PIL image."""
+    if isinstance(image, (str, Path)):
+        path = Path(image).expanduser()
+        if not path.is_file():
+            raise InputError(f"image {path} does not exist")
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"image {path} is not an image OpenCV can read")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    arr = np.asarray(image)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4):
+        raise InputError(f"image array of shape {arr.shape}: expected (h, w, 3) RGB")
+    if arr.dtype != np.uint8:
+        if arr.dtype.kind == "f" and arr.size and float(np.nanmax(arr)) <= 1.0:
+            arr = arr * 255.0
+        arr = np.clip(arr, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(arr[..., :3])
+
+
+def load_depth(depth: str | Path | np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Depth in metres (h, w) from a uint16 millimetre PNG / float image path or an array in metres;
+    it must have the image's size."""
+    from .data.ocid_vlg import DatasetError, read_depth
+
+    where = "depth array"
+    if isinstance(depth, (str, Path)):
+        path = Path(depth).expanduser()
+        where = f"depth image {path}"
+        try:
+            d = read_depth(path)
+        except DatasetError as e:
+            raise InputError(str(e)) from e
+    else:
+        d = np.asarray(depth, dtype=np.float32)
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.shape != tuple(shape):
+        raise InputError(f"{where} is {d.shape[1]}x{d.shape[0]} (w x h) but the image is {shape[1]}x{shape[0]}; they must match pixel for pixel")
+    return d
+
+
+@dataclass
+class Prediction:
+    """What a model says about one sentence, in the image's own pixels."""
+
+    text: str
+    task: str
+    probability: np.ndarray  # (h, w) float32 mask probability
+    threshold: float
+    grasps: list[GraspRectangle] = field(default_factory=list)  # ETRG-A: best first
+    affordance: np.ndarray | None = None  # ETRG-B: (R, h, w) grasp-success probabilities
+    affordance_angles: tuple[float, ...] = ()  # ETRG-B: degrees of each map's closing axis
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.probability > self.threshold
+
+    @property
+    def area(self) -> int:
+        return int(self.mask.sum())
+
+    @property
+    def box(self) -> tuple[int, int, int, int] | None:
+        """(x0, y0, x1, y1) of the mask, inclusive, or None for an empty mask."""
+        ys, xs = np.nonzero(self.mask)
+        if len(xs) == 0:
+            return None
+        return int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())
+
+    @property
+    def score(self) -> float:
+        """Mean probability inside the mask (0 for an empty mask): the model's confidence."""
+        m = self.mask
+        return float(self.probability[m].mean()) if m.any() else 0.0
+
+    @property
+    def best_affordance(self) -> dict[str, float] | None:
+        """ETRG-B: the argmax over (rotation, y, x): pixel, closing-axis angle, probability."""
+        if self.affordance is None:
+            return None
+        r, y, x = np.unravel_index(int(np.argmax(self.affordance)), self.affordance.shape)
+        return {"x": float(x), "y": float(y), "angle": float(self.affordance_angles[r]), "rotation": int(r),
+                "score": float(self.affordance[r, y, x])}
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"text": self.text, "task": self.task, "mask_area": self.area, "mask_box": self.box,
+                               "score": self.score, "threshold": self.threshold}
+        if self.task == "rgs":
+            out["grasps"] = [g.to_dict() for g in self.grasps]
+        if self.affordance is not None:
+            out["affordance"] = self.best_affordance
+        return out
+
+
+class Predictor:
+    """Runs a model on (image, sentences[, depth]) with the preprocessing it was trained with.
+
+    `precision="bf16"` runs under CPU/GPU autocast; `channels_last` and `compile` are the other
+    speed options (see benchmarks/bench_predict.py for what each buys on a CPU).
+    """
+
+    def __init__(self, model, threshold: float = 0.35, top_k: int = 5, precision: str = "fp32",
+                 channels_last: bool = False, compile: bool = False):
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision={precision!r}: choose fp32 or bf16")
+        self.model = model.eval()
+        self.threshold, self.top_k, self.precision = threshold, top_k, precision
+        self.channels_last = channels_last
+        if channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.forward = torch.compile(self.model, dynamic=False) if compile else self.model
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def _autocast(self):
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def prepare(self, image, text: str | list[str], depth=None):
+        """(batch tensors, inverse letterbox matrix, sentences, (h, w) of the image)."""
+        from .data.ocid_vlg import normalise_depth
+        from .data.tokenizer import tokenize
+
+        sentences = [text] if isinstance(text, str) else list(text)
+        if not sentences or not all(isinstance(s, str) and s.strip() for s in sentences):
+            raise InputError(f"text must be a non-empty sentence or a list of them, got {text!r}")
+        rgb = load_image(image)
+        size = self.model.backbone.image_size
+        pixels, inverse = letterbox_image(rgb, size)
+        n = len(sentences)
+        batch = {"image": torch.from_numpy(pixels)[None].expand(n, -1, -1, -1).contiguous(),
+                 "tokens": tokenize(sentences, self.model.backbone.context_length)}
+        if getattr(self.model, "use_depth", False):
+            if depth is None:
+                raise InputError(f"this {type(self.model).__name__} model fuses depth: pass depth=<path or array in metres>")
+            d = normalise_depth(load_depth(depth, rgb.shape[:2]), size, "depth")
+            batch["depth"] = torch.from_numpy(d)[None].expand(n, -1, -1, -1).contiguous()
+        elif depth is not None:
+            load_depth(depth, rgb.shape[:2])  # still refuse a wrong file, but this model ignores depth
+        return batch, inverse, sentences, rgb.shape[:2]
+
+    @torch.inference_mode()
+    def run(self, batch: dict[str, torch.Tensor]):
+        dev = self.device
+        image = batch["image"].to(dev)
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        depth = batch.get("depth")
+        with self._autocast():
+            return self.forward(image, batch["tokens"].to(dev), None if depth is None else depth.to(dev))
+
+    def __call__(self, image, text: str | list[str], depth=None) -> Prediction | list[Prediction]:
+        batch, inverse, sentences, (h, w) = self.prepare(image, text, depth)
+        out = self.run(batch)
+        task = self.model.task
+        maps = [torch.sigmoid(out.logits.float())]
+        if task == "rgs":
+            maps.append(out.grasp.float())
+        affordance = getattr(out, "affordance", None)
+        if task == "rga" and affordance is None:
+            affordance = out.logits  # ETRG-B's logits are its affordance maps
+        stacked = torch.cat(maps, dim=1)
+        inv = torch.from_numpy(inverse)[None].expand(len(sentences), -1, -1)
+        back = unletterbox_maps(stacked, inv, [(h, w)] * len(sentences))
+        results = []
+        for i, s in enumerate(sentences):
+            prob = back[i][0].astype(np.float32)
+            pred = Prediction(s, task, prob, self.threshold)
+            if task == "rgs":
+                pred.grasps = decode_grasps(*back[i][1:5], top_n=self.top_k)
+            results.append(pred)
+        if task == "rga":
+            probs = torch.sigmoid(affordance.float())
+            back_a = unletterbox_maps(probs, inv, [(h, w)] * len(sentences))
+            n_rot = probs.shape[1]
+            for pred, a in zip(results, back_a):
+                pred.affordance = a.astype(np.float32)
+                pred.affordance_angles = tuple(180.0 * r / n_rot for r in range(n_rot))
+        return results[0] if isinstance(text, str) else results
+
+
+def overlay_picture(rgb: np.ndarray, predictions: list[Prediction]) -> np.ndarray:
+    """One panel per sentence: the mask, the grasps (ETRG-A) or the best affordance (ETRG-B), the
+    sentence above; panels side by side."""
+    from .visualise import draw_grasps, overlay
+
+    panels = []
+    for pred in predictions:
+        pic = overlay(rgb, pred.mask, (230, 40, 40))
+        if pred.grasps:
+            pic = draw_grasps(pic, np.stack([g.as_array() for g in pred.grasps]), colour=(255, 255, 0), jaw_colour=(255, 0, 255))
+        if pred.affordance is not None:
+            heat = (pred.affordance.max(axis=0).clip(0, 1) * 255).astype(np.uint8)
+            heat = cv2.cvtColor(cv2.applyColorMap(heat, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+            pic = cv2.addWeighted(pic, 0.55, heat, 0.45, 0)
+            best = pred.best_affordance
+            g = np.array([[best["x"], best["y"], best["angle"], 24.0, 10.0]])
+            pic = draw_grasps(pic, g, colour=(255, 255, 255), jaw_colour=(255, 0, 255))
+        header = np.full((28, pic.shape[1], 3), 255, np.uint8)
+        label = f"{pred.text}  ({pred.score:.2f})"
+        cv2.putText(header, label[:90], (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        panels.append(np.concatenate([header, pic], axis=0))
+    return np.concatenate(panels, axis=1)
