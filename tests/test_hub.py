@@ -306,3 +306,18 @@ def test_predict_command_writes_overlay_and_json(etrg, tmp_path):
     cv2.imwrite(str(small), np.full((50, 50), 500, np.uint16))
     bad = subprocess.run(cmd[:4] + [f"depth={small}"] + cmd[5:], cwd=ROOT, env=env, capture_output=True, text=True)
     assert bad.returncode != 0 and "must match" in bad.stderr
+
+
+@pytest.mark.parametrize("arch", ["tiny", "tiny_vit"])
+def test_one_image_for_several_sentences_equals_repeating_it(arch):
+    """Batch 1 image (+ depth) with N sentences runs the text-independent part once; the result
+    equals giving the image N times."""
+    model = _perturbed(create_model("rgs", arch, depth_weights=None, **TINY))
+    x, t, d = _inputs(n=3, ctx=20)
+    with torch.no_grad():
+        shared = model(x[:1], t, d[:1])
+        repeated = model(x[:1].expand(3, -1, -1, -1), t, d[:1].expand(3, -1, -1, -1))
+    torch.testing.assert_close(shared.logits, repeated.logits, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(shared.grasp, repeated.grasp, atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="2 images for 3 sentences"):
+        model(x[:2], t, d[:2])

@@ -159,14 +159,13 @@ class Predictor:
         rgb = load_image(image)
         size = self.model.backbone.image_size
         pixels, inverse = letterbox_image(rgb, size)
-        n = len(sentences)
-        batch = {"image": torch.from_numpy(pixels)[None].expand(n, -1, -1, -1).contiguous(),
-                 "tokens": tokenize(sentences, self.model.backbone.context_length)}
+        # one image (and depth) for all sentences: the models run its text-independent part once
+        batch = {"image": torch.from_numpy(pixels)[None], "tokens": tokenize(sentences, self.model.backbone.context_length)}
         if getattr(self.model, "use_depth", False):
             if depth is None:
                 raise InputError(f"this {type(self.model).__name__} model fuses depth: pass depth=<path or array in metres>")
             d = normalise_depth(load_depth(depth, rgb.shape[:2]), size, "depth")
-            batch["depth"] = torch.from_numpy(d)[None].expand(n, -1, -1, -1).contiguous()
+            batch["depth"] = torch.from_numpy(d)[None]
         elif depth is not None:
             load_depth(depth, rgb.shape[:2])  # still refuse a wrong file, but this model ignores depth
         return batch, inverse, sentences, rgb.shape[:2]

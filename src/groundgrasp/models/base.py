@@ -63,18 +63,39 @@ class GroundingModel(nn.Module):
         return {k: v for k, v in self.state_dict().items() if not k.startswith(BACKBONE_PREFIX) or k in keep}
 
     # -- the decoder the heads share: pixel-sentence fusion, pixel-words decoder, projector -------
-    def _build_decoder(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float, num_maps: int) -> None:
+    def _build_decoder(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float, num_maps: int | None) -> None:
+        """Pixel-sentence fusion and pixel-words decoder (-> f_c), plus the dynamic-kernel
+        projector to `num_maps` maps (None: a head of its own reads f_c, as ETRG-B's)."""
         self.config.update(dim=dim, decoder_layers=layers, decoder_heads=heads, decoder_ffn_dim=ffn_dim,
                            decoder_dropout=dropout)
         shapes = self.backbone.output_shapes()
         self.fusion = PixelSentenceFusion(shapes, dim)
         self.decoder = PixelWordsDecoder(shapes.word_dim, dim, layers, heads, ffn_dim, dropout)
-        self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=num_maps)
+        if num_maps is not None:
+            self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=num_maps)
+
+    def _fc(self, feats) -> torch.Tensor:
+        """Backbone features -> f_c (B, dim, H/16, W/16), the pixel-words decoder output."""
+        return self.decoder(self.fusion(feats.levels, feats.sentence), feats.words, feats.pad_mask)
+
+    def _depth_tokens(self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None) -> torch.Tensor | None:
+        """Depth-branch tokens for models that fuse depth (None otherwise). One depth map may
+        serve several sentences (batch 1 with N token rows): it is encoded once."""
+        if not getattr(self, "use_depth", False):
+            return None
+        name = type(self).__name__
+        if depth is None:
+            raise ValueError(f"this {name} model fuses depth (model.depth=true): pass a (B, 1, H, W) depth map")
+        if depth.dim() != 4 or depth.shape[1] != 1 or depth.shape[0] not in (1, image.shape[0]) or depth.shape[-2:] != image.shape[-2:]:
+            raise ValueError(f"{name}: depth must be (B, 1, H, W) matching the image {tuple(image.shape)}, got {tuple(depth.shape)}")
+        out = self.depth_encoder(depth.to(image.dtype))
+        if out.shape[0] == 1 and tokens.shape[0] > 1:
+            out = out.expand(tokens.shape[0], -1, -1)
+        return out
 
     def _decode(self, feats) -> tuple[torch.Tensor, torch.Tensor]:
         """Backbone features -> ((B, num_maps, H/4, W/4) logits, f_c)."""
-        fused = self.fusion(feats.levels, feats.sentence)
-        fc = self.decoder(fused, feats.words, feats.pad_mask)
+        fc = self._fc(feats)
         return self.projector(fc, feats.sentence), fc
 
     # -- sharing and using -------------------------------------------------------------------------

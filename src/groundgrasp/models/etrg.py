@@ -112,11 +112,7 @@ class ETRGA(GroundingModel):
         self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=len(PROJECTOR_MAPS))
 
     def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None = None) -> GraspSynthesisOutput:
-        depth_tokens = None
-        if self.use_depth:
-            if depth is None:
-                raise ValueError("this ETRG-A model fuses depth (model.depth=true): pass a (B, 1, H, W) depth map")
-            depth_tokens = self.depth_encoder(depth.to(image.dtype))
+        depth_tokens = self._depth_tokens(image, tokens, depth)
         maps, fc = self._decode(self.backbone(image, tokens, depth_tokens))
         maps = F.interpolate(maps, size=image.shape[-2:], mode="bilinear")
         mask, quality, width, sin, cos = maps.split(1, dim=1)

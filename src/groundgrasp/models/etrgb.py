@@ -38,7 +38,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..modules.decoder import PixelSentenceFusion, PixelWordsDecoder
 from .base import GroundingModel
 from .etrg import DepthEncoder
 
@@ -266,12 +265,9 @@ class ETRGB(GroundingModel):
         self.depth_encoder = (
             DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
         )
-        shapes = self.backbone.output_shapes()
         # The shared decoder without the dynamic-kernel projector: ETRG-B scores from f_c itself.
-        self.fusion = PixelSentenceFusion(shapes, dim)
-        self.decoder = PixelWordsDecoder(
-            shapes.word_dim, dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout
-        )
+        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=None)
+        shapes = self.backbone.output_shapes()
         self.fs_proj = nn.Linear(shapes.sentence_dim, dim)
         # no bias, so that it commutes with the rotation (zero padding stays zero)
         self.reduce = nn.Conv2d(dim, head_channels[0], 1, bias=False)
@@ -299,26 +295,9 @@ class ETRGB(GroundingModel):
     def forward(
         self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None = None
     ) -> AffordanceOutput:
-        depth_tokens = None
-        if self.use_depth:
-            if depth is None:
-                raise ValueError(
-                    "this ETRG-B model fuses depth (model.depth=true): "
-                    "pass a (B, 1, H, W) depth map"
-                )
-            if (
-                depth.dim() != 4
-                or depth.shape[1] != 1
-                or depth.shape[0] != image.shape[0]
-                or depth.shape[-2:] != image.shape[-2:]
-            ):
-                raise ValueError(
-                    f"depth must be (B, 1, H, W) matching the image {tuple(image.shape)}, "
-                    f"got {tuple(depth.shape)}"
-                )
-            depth_tokens = self.depth_encoder(depth.to(image.dtype))
+        depth_tokens = self._depth_tokens(image, tokens, depth)
         feats = self.backbone(image, tokens, depth_tokens)
-        fc = self.decoder(self.fusion(feats.levels, feats.sentence), feats.words, feats.pad_mask)
+        fc = self._fc(feats)
         fa = fc * self.fs_proj(feats.sentence)[:, :, None, None]  # F_a = f_s ⊙ f_c
         h, w = image.shape[-2:]
         return AffordanceOutput(self.score_rotations(self.reduce(fa), (h // 4, w // 4), (h, w)), fc)

@@ -195,6 +195,21 @@ def dense_attention_pool(pool: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return F.relu(out.transpose(1, 2).reshape(b, -1, h, w))
 
 
+def _broadcast(x: torch.Tensor, n: int) -> torch.Tensor:
+    """A batch of one image's features repeated for `n` sentences (no-op when sizes agree)."""
+    if x.shape[0] == n:
+        return x
+    if x.shape[0] != 1:
+        raise ValueError(f"{x.shape[0]} images for {n} sentences: give one image per sentence, or one image for all")
+    return x.expand(n, *x.shape[1:]).contiguous(memory_format=_memory_format(x))
+
+
+def _memory_format(x: torch.Tensor):
+    if x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+        return torch.channels_last
+    return torch.contiguous_format
+
+
 class AdaptedBackbone(nn.Module):
     """A frozen CLIP with the VL-adapter at its fusion points.
 
@@ -333,13 +348,16 @@ class AdaptedBackbone(nn.Module):
 
     def _forward_resnet(self, image, tokens, txt, mask, blocks, depth):
         visual = self.clip.visual
-        vis = visual.layer1(visual.stem(image))
         stages = [visual.layer2, visual.layer3, visual.layer4]
+        # Up to the first fusion the image path does not see the text: one image asked about
+        # several sentences runs it once.
+        vis = _broadcast(stages[0](visual.layer1(visual.stem(image))), tokens.shape[0])
         levels, prev, done = [], None, 0
         for stage, stop in enumerate(self.text_fusion_layers):
             txt = self._run_text(txt, blocks, mask, done, stop)
             done = stop
-            vis = stages[stage](vis)
+            if stage > 0:
+                vis = stages[stage](vis)
             vis, txt, prev, grid = self.adapter.fuse(stage, vis, txt, depth, prev)
             if stage < 2:
                 levels.append(vis)
@@ -360,7 +378,11 @@ class AdaptedBackbone(nn.Module):
             pos = visual.positional_embedding
         x = visual.ln_pre(torch.cat([cls, x], dim=1) + pos.to(x.dtype))
         vblocks = visual.transformer.resblocks
-        levels, prev, done_t, done_v = [], None, 0, 0
+        for i in range(self.visual_fusion_layers[0]):  # text-independent: once per image
+            x = vblocks[i](x)
+        x = _broadcast(x, tokens.shape[0])
+        b = x.shape[0]
+        levels, prev, done_t, done_v = [], None, 0, self.visual_fusion_layers[0]
         for stage, (stop_t, stop_v) in enumerate(zip(self.text_fusion_layers, self.visual_fusion_layers)):
             txt = self._run_text(txt, blocks, mask, done_t, stop_t)
             for i in range(done_v, stop_v):
