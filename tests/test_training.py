@@ -137,12 +137,10 @@ def test_every_backbone_with_res_instantiates(backbone, tmp_path):
     assert module.model.identity.arch == backbone
 
 
-@pytest.mark.parametrize("task", ["rga"])
-def test_unimplemented_tasks_compose_and_fail_clearly(task, tmp_path):
-    cfg = compose([f"task={task}", "backbone=tiny", f"paths.log_dir={tmp_path}"], output_dir=tmp_path)
-    assert cfg.backbone.context_length == 20
-    with pytest.raises(NotImplementedError, match=f"task={task} composes but is not implemented"):
-        train(cfg)
+def test_rga_composes_with_its_simulator_data_and_heightmap_size(tmp_path):
+    cfg = compose(["task=rga", "backbone=tiny", f"paths.log_dir={tmp_path}"], output_dir=tmp_path)
+    assert cfg.backbone.context_length == 20 and cfg.backbone.image_size == 224
+    assert cfg.data._target_.endswith("EpisodeDataModule") and cfg.task.evaluation.cases == 1600
 
 
 def test_train_cfg_job_composes_for_rgs_r101():

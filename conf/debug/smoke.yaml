@@ -4,6 +4,8 @@
 # Random weights (no download), 128 px, one process, two batches of everything, and the
 # generated dataset of the experiment's format (synthetic RES or OCID-VLG, 16 scenes) read by the
 # same loaders in place of the real one (training reads `smoke_data.<task>` when it is set).
+# ETRG-B (task=rga): one online round of 8 episodes, 2 training steps, one replay epoch, one
+# evaluation case per scenario.
 defaults:
   - fast
   - /data@smoke_data.res: synthetic_res
@@ -22,6 +24,9 @@ trainer:
   strategy: auto
   precision: 32-true
   max_time: null
+task:
+  online: {rounds: 1, episodes_per_round: 8, steps_per_round: 2, batch_size: 2, workers: 1}
+  evaluation: {cases: 1, pictures: 1}
 smoke_data:
   res:
     root: ${paths.data_dir}/smoke/synthetic_res

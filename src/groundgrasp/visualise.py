@@ -144,3 +144,40 @@ def log_pictures(trainer, key: str, pictures: list[np.ndarray], captions: list[s
         elif isinstance(logger, TensorBoardLogger):
             for i, pic in enumerate(pictures):
                 logger.experiment.add_image(f"{key}/{i}", pic, trainer.global_step, dataformats="HWC")
+
+
+def affordance_panel(rgb: np.ndarray, probs: np.ndarray, choice: tuple[int, int, int], instruction: str, outcome: str,
+                     target_mask: np.ndarray | None = None) -> np.ndarray:
+    """ETRG-B: [observation + chosen grasp (+ target outline) | the R affordance maps, each labelled
+    with its closing-axis angle], the instruction and the outcome above."""
+    row, col, rot = choice
+    n_rot, size = probs.shape[0], rgb.shape[0]
+    obs = rgb.copy()
+    if target_mask is not None and target_mask.any():
+        contours, _ = cv2.findContours(target_mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(obs, contours, -1, (0, 255, 0), 1)
+    angle = 180.0 * rot / n_rot
+    obs = draw_grasps(obs, np.array([[col, row, angle, 30.0, 10.0]]), colour=(255, 255, 0), jaw_colour=(255, 0, 255))
+    maps = []
+    for r in range(n_rot):
+        m = probs[r]
+        if m.shape[0] != size:
+            m = cv2.resize(m, (size, size), interpolation=cv2.INTER_LINEAR)
+        heat = cv2.cvtColor(cv2.applyColorMap((m.clip(0, 1) * 255).astype(np.uint8), cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+        heat = cv2.addWeighted(rgb, 0.3, heat, 0.7, 0)
+        cv2.putText(heat, f"{180 * r / n_rot:.0f} deg max {m.max():.2f}", (4, size - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+        if r == rot:
+            cv2.rectangle(heat, (0, 0), (size - 1, size - 1), (255, 255, 0), 2)
+        maps.append(heat)
+    while len(maps) % 3:
+        maps.append(np.zeros_like(rgb))
+    grid = np.concatenate([np.concatenate(maps[i:i + 3], axis=1) for i in range(0, len(maps), 3)], axis=0)
+    left = np.zeros((grid.shape[0], size, 3), np.uint8)
+    left[:size] = obs
+    body = np.concatenate([left, grid], axis=1)
+    header = np.full((44, body.shape[1], 3), 255, np.uint8)
+    cv2.putText(header, instruction[:90], (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(header, f"grasp at ({col}, {row}), {angle:.0f} deg: {outcome}"[:100], (6, 38), cv2.FONT_HERSHEY_SIMPLEX,
+                0.45, (90, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([header, body], axis=0)

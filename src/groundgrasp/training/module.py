@@ -67,6 +67,11 @@ class GroundingTask(L.LightningModule):
 
     def _make_metrics(self, cfg: dict[str, Any]) -> nn.ModuleDict:
         """"mask" (mIoU, oIoU, Prec@X) for every task; "grasp" (J@1, J@Any) for task rgs."""
+        if self.model.task == "rga":  # replayed episodes: is the executed grasp's outcome predicted?
+            from torchmetrics import MetricCollection
+            from torchmetrics.classification import BinaryAccuracy
+
+            return nn.ModuleDict({"grasp": MetricCollection({"outcome_accuracy": BinaryAccuracy()})})
         metrics = {"mask": ReferringSegmentationMetrics(
             threshold=cfg.get("threshold", 0.35), precision_at=tuple(cfg.get("precision_at", (0.5, 0.7, 0.9))))}
         if self.model.task == "rgs":
@@ -98,6 +103,12 @@ class GroundingTask(L.LightningModule):
     def _eval_step(self, batch, metrics: nn.ModuleDict, stage: str):
         out = self(batch)
         loss = self.model.loss(out, batch)
+        if self.model.task == "rga":
+            b = torch.arange(len(batch["label"]), device=out.logits.device)
+            executed = out.logits.float()[b, batch["rotation"], batch["pixel"][:, 0], batch["pixel"][:, 1]]
+            metrics["grasp"].update(torch.sigmoid(executed), batch["label"].round().int())
+            self.log(f"{stage}/loss", loss, batch_size=len(b), sync_dist=True)
+            return out
         probs = torch.sigmoid(out.logits.float())[:, 0]
         if "orig_mask" in batch:  # score on masks warped back to each image's original size
             from ..data.letterbox import unletterbox_probs

@@ -138,6 +138,10 @@ def _metrics_to_floats(d: dict[str, Any]) -> dict[str, float]:
 
 def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     """Train (and by default test) the model `cfg` describes. Returns (metrics, objects)."""
+    if cfg.task.name == "rga":  # online collection in the simulator, replay, simulator evaluation
+        from .affordance import train_affordance
+
+        return train_affordance(cfg)
     out = _prepare_run(cfg)
     datamodule = build_datamodule(cfg)
     module = build_module(cfg)
@@ -178,7 +182,11 @@ def run_test(trainer: L.Trainer, module: GroundingTask, datamodule, ckpt_path: s
 
 
 def evaluate(cfg: DictConfig) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Evaluate `cfg.ckpt_path` on every test split of `cfg.data`."""
+    """Evaluate `cfg.ckpt_path` on every test split of `cfg.data` (task=rga: in the simulator)."""
+    if cfg.task.name == "rga":
+        from .affordance import evaluate_affordance
+
+        return evaluate_affordance(cfg)
     out = _prepare_run(cfg)
     module = build_module(cfg)
     ckpt = validate_checkpoint_file(cfg.ckpt_path, module.model.identity)

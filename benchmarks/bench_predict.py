@@ -1,0 +1,206 @@
+"""Inference latency: ETOG and ETRG-A (RN50, 416 px) for one sentence and for 8 sentences about
+one image, p50 / p90 over many calls, per precision mode, optionally next to the official release.
+
+Each (implementation, model, mode) runs in its own process (fresh memory, no cross-talk). Ours is
+timed twice: the bare forward (`forward_*`) and the whole `predict()` call from an RGB array
+(letterbox, tokenise, forward, warp back, decode grasps: `predict_*`). The release runs its own
+forward on the same input sizes. Random weights (timing does not depend on them).
+
+    python benchmarks/bench_predict.py --calls 20 --release-dir /tmp/release --release-rgs-dir /tmp/release_rgs
+
+`--release-dir` / `--release-rgs-dir`: checkouts of hjy-u/ETOG and hjy-u/ETRG-RGS outside this
+repository (with einops and loguru importable, e.g. from ../relpkgs). Also records artifact sizes
+(fp32 and bf16) next to the full-model state dict.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+MODES = {  # name: (bf16, channels_last, compile)
+    "fp32": (False, False, False),
+    "bf16": (True, False, False),
+    "bf16_cl": (True, True, False),
+    "bf16_cl_compile": (True, True, True),
+}
+CONTEXT = {"etog": 17, "etrg": 20}
+TASK = {"etog": "res", "etrg": "rgs"}
+
+
+def _pct(xs, q):
+    return float(np.percentile(np.asarray(xs) * 1000, q))
+
+
+def _inputs(size: int, n: int, ctx: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    rgb = (torch.rand(480, 640, 3, generator=g).numpy() * 255).astype(np.uint8)  # an OCID-sized frame
+    depth = torch.rand(480, 640, generator=g).numpy().astype(np.float32) * 0.5 + 0.5
+    sentences = [f"the red object number {i} on the left" for i in range(n)]
+    return rgb, depth, sentences
+
+
+def worker_ours(args) -> dict:
+    from groundgrasp import create_model
+    from groundgrasp.inference import Predictor
+
+    bf16, cl, compile_ = MODES[args.mode]
+    torch.manual_seed(0)
+    model = create_model(TASK[args.target], "r50", image_size=args.size, **({"depth_weights": None} if args.target == "etrg" else {}))
+    reference = Predictor(model, precision="fp32")
+    predictor = Predictor(model, precision="bf16" if bf16 else "fp32", channels_last=cl, compile=compile_)
+    out = {}
+    for n in (1, 8):
+        rgb, depth, sentences = _inputs(args.size, n, CONTEXT[args.target])
+        d = depth if args.target == "etrg" else None
+        text = sentences[0] if n == 1 else sentences
+        batch, *_ = predictor.prepare(rgb, text, d)
+        t_first = time.perf_counter()
+        predictor.run(batch)  # warm-up (and compilation, when asked)
+        first_call = time.perf_counter() - t_first
+        for _ in range(args.warmup - 1):
+            predictor.run(batch)
+        fwd = []
+        for _ in range(args.calls):
+            t0 = time.perf_counter()
+            predictor.run(batch)
+            fwd.append(time.perf_counter() - t0)
+        full = []
+        for _ in range(args.calls):
+            t0 = time.perf_counter()
+            preds = predictor(rgb, text, d)
+            full.append(time.perf_counter() - t0)
+        ref = reference(rgb, text, d)
+        ref, preds = (ref, preds) if n > 1 else ([ref], [preds])
+        diff = max(float(np.abs(a.probability - b.probability).max()) for a, b in zip(ref, preds))
+        out[f"batch{n}"] = {
+            "forward_p50_ms": _pct(fwd, 50), "forward_p90_ms": _pct(fwd, 90),
+            "predict_p50_ms": _pct(full, 50), "predict_p90_ms": _pct(full, 90),
+            "first_call_s": first_call, "max_abs_prob_diff_vs_fp32": diff, "forward_ms": [x * 1000 for x in fwd],
+        }
+    return out
+
+
+def worker_release(args) -> dict:
+    from bench_train import build_release, fake_batch
+
+    bf16, _, _ = MODES[args.mode]
+    release_dir = args.release_dir if args.target == "etog" else args.release_rgs_dir
+    torch.manual_seed(0)
+    model, _, infer = build_release(args.target, release_dir, args.size)
+    model.eval()
+    numpy = torch.Tensor.numpy
+    # its ETRG eval forward calls .numpy() on its maps, which bf16 tensors refuse: hand it floats
+    torch.Tensor.numpy = lambda self, *a, **k: numpy(self.float() if self.dtype == torch.bfloat16 else self, *a, **k)
+    out = {}
+    for n in (1, 8):
+        batch = fake_batch(n, args.size, CONTEXT[args.target])
+        times = []
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            for i in range(args.warmup + args.calls):
+                t0 = time.perf_counter()
+                infer(batch)
+                if i >= args.warmup:
+                    times.append(time.perf_counter() - t0)
+        out[f"batch{n}"] = {"forward_p50_ms": _pct(times, 50), "forward_p90_ms": _pct(times, 90), "forward_ms": [x * 1000 for x in times]}
+    return out
+
+
+def artifact_sizes(size: int) -> dict:
+    """Bytes of ETOG / ETRG-A RN50 artifacts (fp32, bf16) and of the full-model state dicts."""
+    from groundgrasp import create_model
+
+    out = {}
+    for target in ("etog", "etrg"):
+        model = create_model(TASK[target], "r50", image_size=size, **({"depth_weights": None} if target == "etrg" else {}))
+        with tempfile.TemporaryDirectory() as tmp:
+            a32 = model.save_pretrained(Path(tmp) / "fp32") / "adapter_model.safetensors"
+            a16 = model.save_pretrained(Path(tmp) / "bf16", dtype="bfloat16") / "adapter_model.safetensors"
+            full = Path(tmp) / "full.pth"
+            torch.save(model.state_dict(), full)
+            out[target] = {"artifact_fp32_bytes": a32.stat().st_size, "artifact_bf16_bytes": a16.stat().st_size,
+                           "full_model_state_dict_bytes": full.stat().st_size}
+    out["release_etog_r50_checkpoint_bytes_quoted"] = 804 * 10**6  # the issue's figure for hjy-u/ETOG's RN50 file
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--targets", default="etog,etrg")
+    ap.add_argument("--modes", default="fp32,bf16,bf16_cl,bf16_cl_compile")
+    ap.add_argument("--size", type=int, default=416)
+    ap.add_argument("--calls", type=int, default=20)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--release-dir", default=None, help="hjy-u/ETOG checkout (outside this repository)")
+    ap.add_argument("--release-rgs-dir", default=None, help="hjy-u/ETRG-RGS checkout (outside this repository)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "predict_latency.json"))
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--impl", default="ours", help=argparse.SUPPRESS)
+    ap.add_argument("--target", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        torch.set_num_threads(args.threads)
+        torch.set_flush_denormal(True)
+        warnings.filterwarnings("ignore")
+        result = worker_release(args) if args.impl == "release" else worker_ours(args)
+        Path(args.worker).write_text(json.dumps(result))
+        return
+    runs = []
+    for target in args.targets.split(","):
+        for mode in args.modes.split(","):
+            runs.append(("ours", target, mode))
+            has_release = args.release_dir if target == "etog" else args.release_rgs_dir
+            if has_release and mode in ("fp32", "bf16"):
+                runs.insert(len(runs) - 1, ("release", target, mode))
+    results = []
+    for impl, target, mode in runs:
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            path = f.name
+        cmd = [sys.executable, __file__, "--worker", path, "--impl", impl, "--target", target, "--mode", mode,
+               "--size", str(args.size), "--calls", str(args.calls), "--warmup", str(args.warmup), "--threads", str(args.threads)]
+        for flag, value in (("--release-dir", args.release_dir), ("--release-rgs-dir", args.release_rgs_dir)):
+            if value:
+                cmd += [flag, value]
+        t0 = time.time()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{impl} {target} {mode}: FAILED\n{proc.stderr[-2000:]}", flush=True)
+            results.append({"impl": impl, "target": target, "mode": mode, "error": proc.stderr[-600:]})
+            continue
+        r = {"impl": impl, "target": target, "mode": mode, **json.loads(Path(path).read_text()), "wall_s": time.time() - t0}
+        os.unlink(path)
+        results.append(r)
+        b1, b8 = r["batch1"], r["batch8"]
+        extra = f", predict p50 {b1['predict_p50_ms']:.0f} ms, bf16 diff {b1['max_abs_prob_diff_vs_fp32']:.2e}" if impl == "ours" else ""
+        print(f"{impl:7s} {target} {mode:16s} batch1 p50 {b1['forward_p50_ms']:.0f} / p90 {b1['forward_p90_ms']:.0f} ms"
+              f"{extra}; 8 sentences p50 {b8['forward_p50_ms']:.0f} ms", flush=True)
+    report = {
+        "benchmark": "inference latency, RN50 at %d px, random weights, batch 1 and 8 sentences for one image" % args.size,
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": args.threads,
+                    "torch": torch.__version__},
+        "calls": args.calls, "warmup": args.warmup,
+        "results": results,
+        "artifact_sizes": artifact_sizes(args.size),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=2))
+    print(json.dumps(report["artifact_sizes"], indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+# @package _global_
+# ETRG-B learnt by self-supervision in the simulator, on a 2-core CPU in about 15 minutes:
+#   python src/train.py experiment=quickstart_rga           (task.model.depth=true: with depth)
+# Online rounds of collection (2 processes) and training, a short replay, then the three
+# scenarios on 30 seeded cases each next to the oracle and random-object baselines.
+# Chosen for the budget: a small random-weight CLIP (backbone=tiny) on the heightmap resized to
+# 128 px, a 64-wide decoder, no dropout, w/o depth (the depth branch's full-resolution ResNet-18
+# triples a step), a supervised disc of 4 px around the executed pixel (the paper's VPG-style
+# loss supervises the pixel alone: too sparse for minutes of training), learning rate 1e-3.
+defaults:
+  - override /backbone: tiny
+  - override /task: rga
+
+threads: 2
+backbone:
+  image_size: 128
+  adapter_dropout: 0.0
+task:
+  model:
+    depth: false
+    depth_weights: null
+    dim: 64
+    decoder_ffn_dim: 64
+    decoder_dropout: 0.0
+    label_radius: 4
+  online:
+    rounds: 5
+    episodes_per_round: 400
+    steps_per_round: 150
+    batch_size: 16
+    lr: 1.0e-3
+    epsilon: [0.5, 0.2]
+  optimizer:
+    lr: 3.0e-4
+  evaluation:
+    cases: 30
+    pictures: 6
+data:
+  batch_size: 16
+trainer:
+  max_epochs: 1
