@@ -189,7 +189,7 @@ def main() -> None:
         print(f"{impl:7s} {target} {mode:16s} batch1 p50 {b1['forward_p50_ms']:.0f} / p90 {b1['forward_p90_ms']:.0f} ms"
               f"{extra}; 8 sentences p50 {b8['forward_p50_ms']:.0f} ms", flush=True)
     report = {
-        "benchmark": "inference latency, RN50 at %d px, random weights, batch 1 and 8 sentences for one image" % args.size,
+        "benchmark": f"inference latency, RN50 at {args.size} px, random weights, batch 1 and 8 sentences for one image",
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": args.threads,
                     "torch": torch.__version__},
         "calls": args.calls, "warmup": args.warmup,

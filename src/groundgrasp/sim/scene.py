@@ -7,6 +7,7 @@ and shapes are created once per catalogue item and shared between bodies.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,12 +36,43 @@ class Camera:
     far: float = 2.0
 
 
+_HULLS: dict[tuple[str, int], np.ndarray] = {}
+
+
+def reduced_hull(collision_file, max_vertices: int) -> np.ndarray:
+    """At most `max_vertices` vertices (k, 3) of the convex hull in `collision_file`, spread by
+    farthest-point sampling; cached per process (files do not change once made)."""
+    key = (str(collision_file), int(max_vertices))
+    if key not in _HULLS:
+        import trimesh
+
+        v = np.asarray(trimesh.load_mesh(collision_file).convex_hull.vertices, dtype=np.float64)
+        if len(v) > max_vertices:
+            chosen = [int(np.argmax(np.linalg.norm(v - v.mean(0), axis=1)))]
+            dist = np.linalg.norm(v - v[chosen[0]], axis=1)
+            for _ in range(max_vertices - 1):
+                chosen.append(int(np.argmax(dist)))
+                dist = np.minimum(dist, np.linalg.norm(v - v[chosen[-1]], axis=1))
+            v = v[chosen]
+        _HULLS[key] = v
+    return _HULLS[key]
+
+
 class TabletopWorld:
     """A table and a set of objects; `new_scene` resamples until the scene is sane."""
 
-    def __init__(self, workspace: tuple[float, float] = (0.36, 0.26)):
+    def __init__(self, workspace: tuple[float, float] = (0.36, 0.26), hull_vertices: int | None = None,
+                 dynamics: dict[str, float] | None = None):
+        """`hull_vertices`, if set, caps the vertices of each YCB collision hull (a subset of
+        the full hull's, by farthest-point sampling): contacts with ~1000-vertex hulls make a
+        physics step several times slower. None keeps the cached full hulls. `dynamics`: extra
+        `p.changeDynamics` settings for every object (e.g. rolling friction, so that balls stop)."""
+        if hull_vertices is not None and hull_vertices < 8:
+            raise ValueError(f"hull_vertices must be at least 8 (or None), got {hull_vertices}")
         self.client = p.connect(p.DIRECT)
         self.workspace = workspace
+        self.hull_vertices = hull_vertices
+        self.dynamics = dict(dynamics or {})
         self.reset()
 
     def reset(self) -> None:
@@ -70,7 +102,13 @@ class TabletopWorld:
         if item.name in self._shapes:
             return self._shapes[item.name]
         c = self.client
-        if item.ycb_id:
+        if item.ycb_id and self.hull_vertices is not None:
+            vis_file, col_file = cached_mesh_files(item)
+            hull = reduced_hull(col_file, self.hull_vertices)
+            col = p.createCollisionShape(p.GEOM_MESH, vertices=hull.tolist(), physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_MESH, fileName=str(vis_file), physicsClientId=c)
+            half = float(hull[:, 2].max() - hull[:, 2].min()) / 2
+        elif item.ycb_id:
             vis_file, col_file = cached_mesh_files(item)
             col = p.createCollisionShape(p.GEOM_MESH, fileName=str(col_file), physicsClientId=c)
             vis = p.createVisualShape(p.GEOM_MESH, fileName=str(vis_file), physicsClientId=c)
@@ -102,10 +140,13 @@ class TabletopWorld:
             p.removeBody(o.body, physicsClientId=self.client)
         self.objects = []
 
-    def _choose(self, rng: np.random.Generator, n: int, duplicate_prob: float) -> list[tuple[CatalogueItem, str]]:
+    def _choose(self, rng: np.random.Generator, n: int, duplicate_prob: float,
+                items: Sequence[CatalogueItem] | None = None) -> list[tuple[CatalogueItem, str]]:
+        """`n` (item, colour) picks from `items` (default: the whole catalogue), with duplicates."""
+        items = CATALOGUE if items is None else items
         picks: list[tuple[CatalogueItem, str]] = []
         while len(picks) < n:
-            item = CATALOGUE[rng.integers(len(CATALOGUE))]
+            item = items[rng.integers(len(items))]
             colour = item.colours[rng.integers(len(item.colours))]
             picks.append((item, colour))
             if len(picks) < n and rng.random() < duplicate_prob:
@@ -115,16 +156,22 @@ class TabletopWorld:
                 elif r < 0.75 and len(item.colours) > 1:  # same category, another colour
                     picks.append((item, next(c for c in item.colours if c != colour)))
                 else:  # same colour, another category
-                    same = [it for it in CATALOGUE if colour in it.colours and it.name != item.name]
-                    picks.append((same[rng.integers(len(same))], colour))
+                    same = [it for it in items if colour in it.colours and it.name != item.name]
+                    if same:  # always true for the whole catalogue; a subset may lack one
+                        picks.append((same[rng.integers(len(same))], colour))
         return picks[:n]
 
-    def new_scene(self, rng: np.random.Generator, n_objects: int, duplicate_prob: float = 0.6, max_tries: int = 20, settle_steps: int = 120) -> list[SceneObject]:
-        """Drop `n_objects` objects; resample scenes that explode or lose an object off the table."""
+    def new_scene(self, rng: np.random.Generator, n_objects: int, duplicate_prob: float = 0.6, max_tries: int = 20, settle_steps: int = 120,
+                  picks: Sequence[tuple[CatalogueItem, str]] | None = None) -> list[SceneObject]:
+        """Drop `n_objects` objects; resample scenes that explode or lose an object off the table.
+
+        `picks`, if given, are the (item, colour) pairs to drop (then `n_objects` is ignored and
+        only their poses are resampled); by default they are drawn from the whole catalogue."""
         for _ in range(max_tries):
             self.clear()
             placed: list[tuple[float, float]] = []
-            for item, colour in self._choose(rng, n_objects, duplicate_prob):
+            chosen = self._choose(rng, n_objects, duplicate_prob) if picks is None else list(picks)
+            for item, colour in chosen:
                 col, vis, half = self._shape(item)
                 for _ in range(50):
                     x = rng.uniform(-self.workspace[0] / 2, self.workspace[0] / 2)
@@ -136,7 +183,7 @@ class TabletopWorld:
                 body = p.createMultiBody(0.1, col, vis, basePosition=[x, y, half + 0.005], baseOrientation=orn, physicsClientId=self.client)
                 rgb = COLOURS[colour]
                 p.changeVisualShape(body, -1, rgbaColor=[*rgb, 1], physicsClientId=self.client)
-                p.changeDynamics(body, -1, lateralFriction=0.8, physicsClientId=self.client)
+                p.changeDynamics(body, -1, lateralFriction=0.8, **self.dynamics, physicsClientId=self.client)
                 self.objects.append(SceneObject(body, item, colour))
             for _ in range(settle_steps):
                 p.stepSimulation(physicsClientId=self.client)
