@@ -53,9 +53,15 @@ def affordance_choice(model, obs, text: str) -> dict[str, Any]:
     if not valid.any():
         valid = np.ones((size, size), bool)
     choice = model.select_grasp(out, torch.from_numpy(valid))
-    scale = obs.rgb.shape[0] / size
-    row = min(int((int(choice.row[0]) + 0.5) * scale), obs.rgb.shape[0] - 1)
-    col = min(int((int(choice.col[0]) + 0.5) * scale), obs.rgb.shape[1] - 1)
+    scale, n = obs.rgb.shape[0] / size, obs.rgb.shape[0]
+    r, c = int(choice.row[0]), int(choice.col[0])
+    row, col = min(int((r + 0.5) * scale), n - 1), min(int((c + 0.5) * scale), n - 1)
+    if scale != 1 and not obs.height[row, col] > VALID_HEIGHT:  # the cell's centre fell off the object's edge
+        r0, c0 = int(r * scale), int(c * scale)
+        block = obs.height[r0:int((r + 1) * scale) + 1, c0:int((c + 1) * scale) + 1] > VALID_HEIGHT
+        if block.any():
+            dr, dc = np.argwhere(block)[0]
+            row, col = r0 + int(dr), c0 + int(dc)
     return {"row": row, "col": col, "rotation": int(choice.rotation[0]), "score": float(choice.score[0]),
             "probs": torch.sigmoid(out.logits.float())[0].numpy()}
 
