@@ -7,8 +7,10 @@ and shapes are created once per catalogue item and shared between bodies.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pybullet as p
@@ -58,6 +60,22 @@ def reduced_hull(collision_file, max_vertices: int) -> np.ndarray:
     return _HULLS[key]
 
 
+def reduced_hull_file(collision_file, max_vertices: int) -> Path:
+    """An .obj of the convex hull of `reduced_hull`, written once next to `collision_file`
+    (atomically): pybullet then loads it from a file, since passing vertex lists to
+    `createCollisionShape` leaks their Python floats (pybullet 3.2.7)."""
+    collision_file = Path(collision_file)
+    path = collision_file.with_name(f"{collision_file.stem}_hull{int(max_vertices)}.obj")
+    if not path.is_file():
+        import trimesh
+
+        hull = trimesh.convex.convex_hull(reduced_hull(collision_file, max_vertices))
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.obj")
+        hull.export(str(tmp))
+        os.replace(tmp, path)  # a concurrent worker never reads half a file
+    return path
+
+
 class TabletopWorld:
     """A table and a set of objects; `new_scene` resamples until the scene is sane."""
 
@@ -88,8 +106,11 @@ class TabletopWorld:
         self.objects: list[SceneObject] = []
 
     def close(self) -> None:
-        if p.isConnected(self.client):
+        # Once only: pybullet reuses client ids, so a second close (e.g. from __del__) could
+        # disconnect a newer world that got this id.
+        if self.client >= 0 and p.isConnected(self.client):
             p.disconnect(self.client)
+        self.client = -1
 
     def __del__(self):
         try:
@@ -105,7 +126,8 @@ class TabletopWorld:
         if item.ycb_id and self.hull_vertices is not None:
             vis_file, col_file = cached_mesh_files(item)
             hull = reduced_hull(col_file, self.hull_vertices)
-            col = p.createCollisionShape(p.GEOM_MESH, vertices=hull.tolist(), physicsClientId=c)
+            hull_file = reduced_hull_file(col_file, self.hull_vertices)
+            col = p.createCollisionShape(p.GEOM_MESH, fileName=str(hull_file), physicsClientId=c)
             vis = p.createVisualShape(p.GEOM_MESH, fileName=str(vis_file), physicsClientId=c)
             half = float(hull[:, 2].max() - hull[:, 2].min()) / 2
         elif item.ycb_id:
