@@ -321,3 +321,11 @@ def test_one_image_for_several_sentences_equals_repeating_it(arch):
     torch.testing.assert_close(shared.grasp, repeated.grasp, atol=1e-5, rtol=1e-4)
     with pytest.raises(ValueError, match="2 images for 3 sentences"):
         model(x[:2], t, d[:2])
+
+
+def test_torch_hub_loads_an_artifact(etog, tmp_path):
+    folder = etog.save_pretrained(tmp_path / "a")
+    model = torch.hub.load(str(ROOT), "from_pretrained", str(folder), source="local", trust_repo=True)
+    x, t, _ = _inputs()
+    with torch.no_grad():
+        assert torch.equal(model(x, t).logits, etog(x, t).logits)

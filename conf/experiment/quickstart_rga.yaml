@@ -4,7 +4,7 @@
 # Online rounds of collection (2 processes) and training, a short replay, then the three
 # scenarios on 30 seeded cases each next to the oracle and random-object baselines.
 # Chosen for the budget: a small random-weight CLIP (backbone=tiny) on the heightmap resized to
-# 128 px, a 64-wide decoder, no dropout, w/o depth (the depth branch's full-resolution ResNet-18
+# 128 px, a 64-wide decoder and a 32-wide affordance head, bf16 autocast, no dropout, w/o depth (the depth branch's full-resolution ResNet-18
 # triples a step), a supervised disc of 4 px around the executed pixel (the paper's VPG-style
 # loss supervises the pixel alone: too sparse for minutes of training), learning rate 1e-3.
 defaults:
@@ -23,6 +23,8 @@ task:
     decoder_ffn_dim: 64
     decoder_dropout: 0.0
     label_radius: 4
+    background_weight: 0.05       # untried grasps as weak failures: the argmax goes where grasps worked
+    head_channels: [32, 32, 32]   # the head runs on 6 rotations x batch canvases: a third of the default cost
   online:
     rounds: 5
     episodes_per_round: 400
@@ -30,12 +32,14 @@ task:
     batch_size: 16
     lr: 1.0e-3
     epsilon: [0.5, 0.2]
+    bf16: true
   optimizer:
     lr: 3.0e-4
   evaluation:
-    cases: 30
+    cases: 50
     pictures: 6
 data:
   batch_size: 16
 trainer:
   max_epochs: 1
+  precision: bf16-mixed

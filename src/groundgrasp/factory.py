@@ -9,7 +9,7 @@ from .models import ETOG, ETRGA, ETRGB, GroundingModel
 MODELS: dict[str, type[GroundingModel]] = {"backbone": GroundingModel, "res": ETOG, "rgs": ETRGA, "rga": ETRGB}
 BACKBONE_KEYS = {
     "image_size", "context_length", "adapter_dim", "adapter_heads", "adapter_ffn_dim", "adapter_dropout",
-    "text_fusion_layers", "visual_fusion_layers", "train_position_embeddings", "batchnorm", "use_depth", "random_seed",
+    "text_fusion_layers", "visual_fusion_layers", "train_position_embeddings", "batchnorm", "use_depth", "random_seed", "vit_release_layout",
 }
 DEFAULT_CONTEXT = {"res": 17, "rgs": 20, "rga": 20, "backbone": 17}
 

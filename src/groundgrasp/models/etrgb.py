@@ -226,6 +226,8 @@ class ETRGB(GroundingModel):
         head_dilations: Sequence[int] = (1, 2, 4),
         head_groups: int = 8,
         label_radius: int = 0,
+        head_stride: int = 4,
+        background_weight: float = 0.0,
     ):
         # plain lists (a Hydra ListConfig or a tuple may come in): the config must be JSON
         head_channels = [int(c) for c in head_channels]
@@ -242,6 +244,8 @@ class ETRGB(GroundingModel):
                 f"model.head_groups={head_groups} must divide every head channel count "
                 f"{head_channels}"
             )
+        if head_stride not in (2, 4, 8, 16):
+            raise ValueError(f"model.head_stride must be 2, 4, 8 or 16, got {head_stride}")
         if label_radius < 0:
             raise ValueError(f"model.label_radius must be >= 0, got {label_radius}")
         backbone = {**backbone, "use_depth": bool(depth)}
@@ -259,9 +263,14 @@ class ETRGB(GroundingModel):
             head_dilations=head_dilations,
             head_groups=head_groups,
             label_radius=label_radius,
+            head_stride=head_stride,
+            background_weight=background_weight,
         )
         self.use_depth = bool(depth)
         self.num_rotations, self.label_radius = num_rotations, label_radius
+        # the head's working resolution: its cost grows with (canvas side)^2 x rotations x batch
+        self.head_stride = head_stride
+        self.background_weight = float(background_weight)
         self.depth_encoder = (
             DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
         )
@@ -300,7 +309,7 @@ class ETRGB(GroundingModel):
         fc = self._fc(feats)
         fa = fc * self.fs_proj(feats.sentence)[:, :, None, None]  # F_a = f_s ⊙ f_c
         h, w = image.shape[-2:]
-        return AffordanceOutput(self.score_rotations(self.reduce(fa), (h // 4, w // 4), (h, w)), fc)
+        return AffordanceOutput(self.score_rotations(self.reduce(fa), (h // self.head_stride, w // self.head_stride), (h, w)), fc)
 
     def score_rotations(
         self, x: torch.Tensor, size: tuple[int, int], out_size: tuple[int, int]
@@ -335,16 +344,24 @@ class ETRGB(GroundingModel):
             raise ValueError(f"batch['label'] must be in [0, 1], got {label.tolist()}")
         maps = logits[torch.arange(b, device=logits.device), rotation]  # (B, H, W)
         if self.label_radius == 0:
-            return F.binary_cross_entropy_with_logits(
+            loss = F.binary_cross_entropy_with_logits(
                 maps[torch.arange(b, device=maps.device), rows, cols], label
             )
-        ys = torch.arange(h, device=maps.device)[None, :, None] - rows[:, None, None]
-        xs = torch.arange(w, device=maps.device)[None, None, :] - cols[:, None, None]
-        disc = (ys * ys + xs * xs <= self.label_radius**2).float()
-        bce = F.binary_cross_entropy_with_logits(
-            maps, label[:, None, None].expand_as(maps), reduction="none"
-        )
-        return ((bce * disc).sum((1, 2)) / disc.sum((1, 2))).mean()
+        else:
+            ys = torch.arange(h, device=maps.device)[None, :, None] - rows[:, None, None]
+            xs = torch.arange(w, device=maps.device)[None, None, :] - cols[:, None, None]
+            disc = (ys * ys + xs * xs <= self.label_radius**2).float()
+            bce = F.binary_cross_entropy_with_logits(
+                maps, label[:, None, None].expand_as(maps), reduction="none"
+            )
+            loss = ((bce * disc).sum((1, 2)) / disc.sum((1, 2))).mean()
+        if self.background_weight > 0:
+            # ours: every untried (pixel, rotation) is taken as a weak failure, so that the argmax
+            # goes where grasps were seen to work rather than to maps nothing has constrained
+            loss = loss + self.background_weight * F.binary_cross_entropy_with_logits(
+                logits, torch.zeros_like(logits)
+            )
+        return loss
 
     def select_grasp(self, out: AffordanceOutput, valid: torch.Tensor | None = None) -> GraspChoice:
         """(row, col, rotation, score) per sample: the argmax over (rotation, row, col); see

@@ -233,6 +233,7 @@ class AdaptedBackbone(nn.Module):
         batchnorm: str = "frozen",
         use_depth: bool = False,
         random_seed: int = 0,
+        vit_release_layout: bool = False,
     ):
         super().__init__()
         if batchnorm not in ("frozen", "train"):
@@ -242,6 +243,10 @@ class AdaptedBackbone(nn.Module):
         self.context_length = context_length
         self.image_size = image_size
         self.batchnorm = batchnorm
+        # The release's ViT reshapes its final forward-visual term from (tokens, batch, C) without
+        # a permute, so its trained weights expect that scrambled term; imported ViT checkpoints
+        # set this to reproduce their outputs (our own models add the term as laid out).
+        self.vit_release_layout = bool(vit_release_layout)
         clip, identity = load_clip(spec.name, weights, image_size, context_length, random_seed)
         self.identity = BackboneIdentity(**{**identity.to_dict(), "batchnorm": batchnorm})
         clip.requires_grad_(False)
@@ -398,7 +403,11 @@ class AdaptedBackbone(nn.Module):
             x = vblocks[i](x)
         x = visual.ln_post(x) @ visual.proj
         fwd = self.adapter.forward_visual(prev[0])
-        final = (x + fwd)[:, 1:].transpose(1, 2).reshape(b, -1, gh, gw)
+        if self.vit_release_layout:
+            term = fwd.transpose(0, 1)[1:].reshape(b, -1, gh, gw)  # as the release: no permute
+            final = x[:, 1:].transpose(1, 2).reshape(b, -1, gh, gw) + term
+        else:
+            final = (x + fwd)[:, 1:].transpose(1, 2).reshape(b, -1, gh, gw)
         levels.append(final)
         words, sentence = self._finish_text(txt, tokens, prev[1], blocks, mask, done_t)
         return BackboneOutput(levels, words, tokens == 0, sentence)

@@ -47,7 +47,10 @@ def affordance_choice(model, obs, text: str) -> dict[str, Any]:
     tokens = tokenize(text, model.backbone.context_length)[None]
     depth_t = torch.from_numpy(depth)[None] if getattr(model, "use_depth", False) else None
     out = model(torch.from_numpy(image)[None], tokens, depth_t)
-    valid = obs.height > VALID_HEIGHT
+    # on an object and not at its rim: the jaws need something between them
+    valid = cv2.erode((obs.height > VALID_HEIGHT).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    if not valid.any():
+        valid = obs.height > VALID_HEIGHT
     if valid.shape[0] != size:
         valid = cv2.resize(valid.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) > 0
     if not valid.any():
@@ -272,6 +275,12 @@ def train_affordance(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]
     module.model.save_pretrained(out / "artifact", metrics={"online": history})
     if cfg.get("test_after_training", True):
         results = run_evaluation(module.model, cfg, out)
+        if trainer is not None and trainer.loggers:  # the evaluation pictures, to TensorBoard / wandb too
+            from ..visualise import log_pictures
+
+            files = sorted((out / "pictures").glob("*.png"))
+            pics = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
+            log_pictures(trainer, "test/affordance", pics, [f.stem for f in files])
         metrics.update({f"test/{p}/{s}/{k}": v for p, per in results.items() for s, r in per.items() for k, v in r.items() if k != "cases"})
         artifact_metrics = {f"{p} ({s})": r for p, per in results.items() for s, r in per.items()}
         module.model.save_pretrained(out / "artifact", metrics={**artifact_metrics, "online": history})
