@@ -77,17 +77,19 @@ def worker_ours(args) -> dict:
             t0 = time.perf_counter()
             predictor.run(batch)
             fwd.append(time.perf_counter() - t0)
-        full = []
-        for _ in range(args.calls):
+        full = []  # the whole predict() call, at batch 1 only (for 8 sentences the forward dominates)
+        for _ in range(args.calls if n == 1 else 0):
             t0 = time.perf_counter()
             preds = predictor(rgb, text, d)
             full.append(time.perf_counter() - t0)
+        if n > 1:
+            preds = predictor(rgb, text, d)
         ref = reference(rgb, text, d)
         ref, preds = (ref, preds) if n > 1 else ([ref], [preds])
         diff = max(float(np.abs(a.probability - b.probability).max()) for a, b in zip(ref, preds))
         out[f"batch{n}"] = {
             "forward_p50_ms": _pct(fwd, 50), "forward_p90_ms": _pct(fwd, 90),
-            "predict_p50_ms": _pct(full, 50), "predict_p90_ms": _pct(full, 90),
+            "predict_p50_ms": _pct(full, 50) if full else None, "predict_p90_ms": _pct(full, 90) if full else None,
             "first_call_s": first_call, "max_abs_prob_diff_vs_fp32": diff, "forward_ms": [x * 1000 for x in fwd],
         }
     return out
@@ -139,7 +141,7 @@ def artifact_sizes(size: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--targets", default="etog,etrg")
-    ap.add_argument("--modes", default="fp32,bf16,bf16_cl,bf16_cl_compile")
+    ap.add_argument("--modes", default="fp32,bf16,bf16_cl")
     ap.add_argument("--size", type=int, default=416)
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)

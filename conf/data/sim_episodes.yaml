@@ -6,3 +6,4 @@ batch_size: 32
 eval_batch_size: 64
 num_workers: 0
 val_fraction: 0.05
+lifted_region: false  # true: the whole lifted object (what vanished from the view) takes the label (ours)

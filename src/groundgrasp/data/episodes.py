@@ -43,11 +43,12 @@ class AffordanceEpisodes(Dataset):
     """Samples over one or more collected episode folders (see the module docstring)."""
 
     def __init__(self, roots: list[str | Path], image_size: int = 224, context_length: int = 20, relabel: bool = True,
-                 cached_shards: int = 128):
+                 cached_shards: int = 128, lifted_region: bool = False):
         from ..sim.collect import EpisodeDataset
 
         self.sets = [EpisodeDataset(r) for r in roots]
         self.image_size, self.context_length = image_size, context_length
+        self.lifted_region = lifted_region
         self.samples: list[tuple[int, int, str, float]] = []  # (set, episode, text, label)
         for s, ds in enumerate(self.sets):
             for i, meta in enumerate(ds.records):
@@ -68,7 +69,8 @@ class AffordanceEpisodes(Dataset):
                 self._shards.popitem(last=False)
         self._shards.move_to_end(key)
         arrays = self._shards[key]
-        return {**rec, "rgb": arrays["rgb"][rec["slot"]], "height": arrays["height"][rec["slot"]].astype(np.float32)}
+        return {**rec, "rgb": arrays["rgb"][rec["slot"]], "height": arrays["height"][rec["slot"]].astype(np.float32),
+                "seg": arrays["seg"][rec["slot"]]}
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -82,14 +84,26 @@ class AffordanceEpisodes(Dataset):
         image, depth = heightmap_inputs(ep["rgb"], ep["height"], self.image_size)
         scale = self.image_size / ep["rgb"].shape[0]
         pixel = [min(int(ep["row"] * scale), self.image_size - 1), min(int(ep["col"] * scale), self.image_size - 1)]
-        return {"image": torch.from_numpy(image), "depth": torch.from_numpy(depth),
+        item = {"image": torch.from_numpy(image), "depth": torch.from_numpy(depth),
                 "tokens": tokenize(text, self.context_length), "pixel": torch.tensor(pixel, dtype=torch.long),
                 "rotation": torch.tensor(int(ep["rotation"]), dtype=torch.long), "label": torch.tensor(label),
                 "sentence": text}
+        if self.lifted_region:
+            # The object a grasp lifted is what vanished from the view (the before / after
+            # difference a real robot sees): all of it takes this sample's label at the executed
+            # rotation (ours; denser than the executed pixel alone).
+            region = np.zeros((self.image_size, self.image_size), bool)
+            if ep.get("lifted") is not None:
+                lifted = (ep["seg"] == int(ep["lifted"])).astype(np.uint8)
+                region = cv2.resize(lifted, (self.image_size,) * 2, interpolation=cv2.INTER_NEAREST) > 0
+            item["label_region"] = torch.from_numpy(region)
+        return item
 
 
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     out = {k: torch.stack([it[k] for it in items]) for k in ("image", "depth", "tokens", "pixel", "rotation", "label")}
+    if "label_region" in items[0]:
+        out["label_region"] = torch.stack([it["label_region"] for it in items])
     out["sentences"] = [it["sentence"] for it in items]
     return out
 
@@ -101,17 +115,19 @@ class EpisodeDataModule(_GroundingDataModule):
     collate_fn = staticmethod(collate)
 
     def __init__(self, roots: list[str | Path], image_size: int = 224, context_length: int = 20, batch_size: int = 32,
-                 eval_batch_size: int = 64, num_workers: int = 0, val_fraction: float = 0.05, seed: int = 0):
+                 eval_batch_size: int = 64, num_workers: int = 0, val_fraction: float = 0.05, seed: int = 0,
+                 lifted_region: bool = False):
         super().__init__("train", "val", None, batch_size, eval_batch_size, num_workers, seed, ["val"])
         self.roots = [Path(r) for r in roots]
         self.image_size, self.context_length, self.val_fraction = image_size, context_length, val_fraction
+        self.lifted_region = lifted_region
         self._all: AffordanceEpisodes | None = None
 
     def make_dataset(self, split: str, train: bool = False) -> Dataset:
         from torch.utils.data import Subset
 
         if self._all is None:
-            self._all = AffordanceEpisodes(self.roots, self.image_size, self.context_length)
+            self._all = AffordanceEpisodes(self.roots, self.image_size, self.context_length, lifted_region=self.lifted_region)
             order = np.random.default_rng(self.seed).permutation(len(self._all))
             n_val = max(1, int(round(self.val_fraction * len(order)))) if len(order) > 1 else 0
             self._split = {"val": order[:n_val].tolist(), "train": order[n_val:].tolist()}

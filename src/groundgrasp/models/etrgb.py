@@ -343,7 +343,8 @@ class ETRGB(GroundingModel):
         if not torch.isfinite(label).all() or ((label < 0) | (label > 1)).any():
             raise ValueError(f"batch['label'] must be in [0, 1], got {label.tolist()}")
         maps = logits[torch.arange(b, device=logits.device), rotation]  # (B, H, W)
-        if self.label_radius == 0:
+        region = batch.get("label_region")
+        if self.label_radius == 0 and region is None:
             loss = F.binary_cross_entropy_with_logits(
                 maps[torch.arange(b, device=maps.device), rows, cols], label
             )
@@ -351,6 +352,10 @@ class ETRGB(GroundingModel):
             ys = torch.arange(h, device=maps.device)[None, :, None] - rows[:, None, None]
             xs = torch.arange(w, device=maps.device)[None, None, :] - cols[:, None, None]
             disc = (ys * ys + xs * xs <= self.label_radius**2).float()
+            if region is not None:  # (B, H, W) bool: e.g. the lifted object (data.lifted_region)
+                if tuple(region.shape) != (b, h, w):
+                    raise ValueError(f"batch['label_region'] must be ({b}, {h}, {w}), got {tuple(region.shape)}")
+                disc = torch.maximum(disc, region.to(disc.device, disc.dtype))
             bce = F.binary_cross_entropy_with_logits(
                 maps, label[:, None, None].expand_as(maps), reduction="none"
             )

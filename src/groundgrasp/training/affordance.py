@@ -175,7 +175,8 @@ def run_evaluation(model, cfg: DictConfig, out: Path) -> dict[str, Any]:
 
 # -- training -----------------------------------------------------------------------------------
 def _online_steps(module, roots: list[Path], cfg, steps: int, opt, generator: torch.Generator) -> float:
-    ds = AffordanceEpisodes(roots, cfg.backbone.image_size, cfg.backbone.context_length)
+    ds = AffordanceEpisodes(roots, cfg.backbone.image_size, cfg.backbone.context_length,
+                            lifted_region=bool(cfg.data.get("lifted_region", False)))
     model = module.model.train()
     batch_size = int(cfg.task.online.batch_size)
     losses = []
@@ -258,7 +259,7 @@ def train_affordance(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]
         datamodule = EpisodeDataModule(roots, cfg.backbone.image_size, cfg.backbone.context_length,
                                        batch_size=int(cfg.data.batch_size), eval_batch_size=int(cfg.data.eval_batch_size),
                                        num_workers=int(cfg.data.num_workers), val_fraction=float(cfg.data.val_fraction),
-                                       seed=int(cfg.seed))
+                                       seed=int(cfg.seed), lifted_region=bool(cfg.data.get("lifted_region", False)))
         loggers = _loggers(cfg)
         callbacks = [c for c in _callbacks(cfg) if not isinstance(c, L.pytorch.callbacks.LearningRateMonitor) or loggers]
         callbacks = [c for c in callbacks if type(c).__name__ != "ValidationPictures"]
