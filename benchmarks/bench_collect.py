@@ -147,9 +147,8 @@ def main() -> None:
             "python": platform.python_version(),
             "load_average_before": [round(v, 2) for v in load_before],
             "load_average_after": [round(v, 2) for v in load_after],
-            "note": "2 cores shared with 3 other agents' processes running at the time of "
-            "measurement (see the load averages): numbers may be low, and 2-process "
-            "scaling is bounded by the cores the others left free.",
+            "note": "other processes on the machine show in the load averages; with 2 cores, "
+            "2-process scaling is bounded by whatever else runs.",
         },
         "policy": "RandomTargetPolicy(oracle_prob=0.25)",
         "target_attempts_per_s_per_process": 8,

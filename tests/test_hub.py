@@ -240,17 +240,19 @@ def test_adapters_share_one_frozen_clip(etog, etrg, tmp_path):
         assert torch.equal(adapters["grasp"](x, t, d).grasp, etrg(x, t, d).grasp)
 
 
-def test_adapter_set_swaps_batchnorm_statistics(etog, tmp_path):
+@pytest.mark.parametrize("bn_first", [False, True])
+def test_adapter_set_swaps_batchnorm_statistics(etog, tmp_path, bn_first):
     """An artifact in the release's BatchNorm mode brings its own backbone statistics; selecting
-    another adapter must put the CLIP's own back."""
+    another adapter must put the CLIP's own back (whichever was loaded first)."""
     drifted = _perturbed(create_model("res", "tiny", batchnorm="train", **TINY))
     with torch.no_grad():
         for name, buf in drifted.backbone.clip.named_buffers():
             if name.endswith("running_mean"):
                 buf.add_(0.3)
     adapters = AdapterSet()
-    adapters.add("plain", etog.save_pretrained(tmp_path / "plain"))
-    adapters.add("release_bn", drifted.save_pretrained(tmp_path / "bn"))
+    plain, bn = etog.save_pretrained(tmp_path / "plain"), drifted.save_pretrained(tmp_path / "bn")
+    for name, folder in ([("release_bn", bn), ("plain", plain)] if bn_first else [("plain", plain), ("release_bn", bn)]):
+        adapters.add(name, folder)
     x, t, _ = _inputs()
     with torch.no_grad():
         for _ in range(2):  # back and forth
@@ -329,3 +331,16 @@ def test_torch_hub_loads_an_artifact(etog, tmp_path):
     x, t, _ = _inputs()
     with torch.no_grad():
         assert torch.equal(model(x, t).logits, etog(x, t).logits)
+
+
+def test_predict_for_etrgb_returns_affordance_maps_and_a_best_grasp(tmp_path):
+    from groundgrasp.inference import overlay_picture
+
+    model = _perturbed(create_model("rga", "tiny", image_size=128, dim=64, decoder_ffn_dim=64, depth=False))
+    rgb = np.random.default_rng(0).integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    pred = model.predict(rgb, "pick up the red cube")
+    assert pred.affordance.shape == (6, 224, 224) and pred.affordance_angles == (0.0, 30.0, 60.0, 90.0, 120.0, 150.0)
+    best = pred.best_affordance
+    assert pred.affordance[best["rotation"], int(best["y"]), int(best["x"])] == pytest.approx(pred.affordance.max())
+    np.testing.assert_allclose(pred.probability, pred.affordance.max(axis=0))
+    assert "affordance" in pred.to_dict() and overlay_picture(rgb, [pred]).shape[1] == 224

@@ -74,7 +74,7 @@ class Prediction:
 
     text: str
     task: str
-    probability: np.ndarray  # (h, w) float32 mask probability
+    probability: np.ndarray  # (h, w) float32 mask probability (ETRG-B: the best rotation's grasp success)
     threshold: float
     grasps: list[GraspRectangle] = field(default_factory=list)  # ETRG-A: best first
     affordance: np.ndarray | None = None  # ETRG-B: (R, h, w) grasp-success probabilities
@@ -184,29 +184,24 @@ class Predictor:
         batch, inverse, sentences, (h, w) = self.prepare(image, text, depth)
         out = self.run(batch)
         task = self.model.task
-        maps = [torch.sigmoid(out.logits.float())]
+        n = len(sentences)
+        inv = torch.from_numpy(inverse)[None].expand(n, -1, -1)
+        maps = torch.sigmoid(out.logits.float())  # mask; ETRG-B: its R affordance maps (no mask)
         if task == "rgs":
-            maps.append(out.grasp.float())
-        affordance = getattr(out, "affordance", None)
-        if task == "rga" and affordance is None:
-            affordance = out.logits  # ETRG-B's logits are its affordance maps
-        stacked = torch.cat(maps, dim=1)
-        inv = torch.from_numpy(inverse)[None].expand(len(sentences), -1, -1)
-        back = unletterbox_maps(stacked, inv, [(h, w)] * len(sentences))
+            maps = torch.cat([maps, out.grasp.float()], dim=1)
+        back = unletterbox_maps(maps, inv, [(h, w)] * n)
         results = []
-        for i, s in enumerate(sentences):
-            prob = back[i][0].astype(np.float32)
-            pred = Prediction(s, task, prob, self.threshold)
-            if task == "rgs":
-                pred.grasps = decode_grasps(*back[i][1:5], top_n=self.top_k)
+        for s, m in zip(sentences, back):
+            m = m.astype(np.float32)
+            if task == "rga":
+                n_rot = m.shape[0]
+                pred = Prediction(s, task, m.max(axis=0), self.threshold, affordance=m,
+                                  affordance_angles=tuple(180.0 * r / n_rot for r in range(n_rot)))
+            else:
+                pred = Prediction(s, task, m[0], self.threshold)
+                if task == "rgs":
+                    pred.grasps = decode_grasps(*m[1:5], top_n=self.top_k)
             results.append(pred)
-        if task == "rga":
-            probs = torch.sigmoid(affordance.float())
-            back_a = unletterbox_maps(probs, inv, [(h, w)] * len(sentences))
-            n_rot = probs.shape[1]
-            for pred, a in zip(results, back_a):
-                pred.affordance = a.astype(np.float32)
-                pred.affordance_angles = tuple(180.0 * r / n_rot for r in range(n_rot))
         return results[0] if isinstance(text, str) else results
 
 

@@ -175,7 +175,7 @@ def model_card(config: dict[str, Any], weights_bytes: int, notes: str | None = N
         "supplies (see the groundgrasp README, section Model hub).", "",
         "```python",
         "import groundgrasp",
-        "model = groundgrasp.from_pretrained(\"<this folder or hub id>\", weights=\"openai\")",
+        f"model = groundgrasp.from_pretrained(\"<this folder or hub id>\")  # on CLIP weights {weights}",
         "result = model.predict(\"scene.png\", \"the red mug\")",
         "```", "",
         "## Backbone", "",
@@ -318,16 +318,10 @@ def load_tensors_into(model: GroundingModel, info: ArtifactInfo) -> None:
         raise ArtifactError(f"{path}: missing {leftover[:8]}, unexpected {result.unexpected_keys[:8]}")
 
 
-def from_pretrained(
-    source: str | Path,
-    weights: str | None = "auto",
-    backbone: str | None = None,
-    revision: str | None = None,
-    device: str | torch.device = "cpu",
-) -> GroundingModel:
-    """Build the frozen CLIP (`weights`: "auto" = the weights the artifact records it was trained
-    on, "openai", a CLIP weight file, or None for random init), then load the artifact's adapter, decoder and depth branch onto it. Returns the model in
-    eval mode. `backbone` (optional) asserts the architecture the caller expects."""
+def build_unloaded(source: str | Path, weights: str | None = "auto", backbone: str | None = None,
+                   revision: str | None = None) -> tuple[GroundingModel, ArtifactInfo]:
+    """The model an artifact describes, on its frozen CLIP, every tensor name and shape checked,
+    its own tensors not loaded yet (`load_tensors_into`)."""
     directory = resolve_artifact(source, revision)
     info = read_artifact_info(directory)
     header = _read_header(directory / WEIGHTS_NAME)
@@ -337,6 +331,21 @@ def from_pretrained(
         check_identity(model.identity, info.identity.to_dict(), str(directory))
     except CheckpointError as e:
         raise ArtifactError(str(e)) from e
+    return model, info
+
+
+def from_pretrained(
+    source: str | Path,
+    weights: str | None = "auto",
+    backbone: str | None = None,
+    revision: str | None = None,
+    device: str | torch.device = "cpu",
+) -> GroundingModel:
+    """Build the frozen CLIP (`weights`: "auto" = the weights the artifact records it was trained
+    on, "openai", a CLIP weight file, or None for random init), then load the artifact's adapter,
+    decoder and depth branch onto it. Returns the model in eval mode. `backbone` (optional)
+    asserts the architecture the caller expects."""
+    model, info = build_unloaded(source, weights, backbone, revision)
     load_tensors_into(model, info)
     model.artifact_info = info
     return model.to(device).eval()

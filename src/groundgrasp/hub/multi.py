@@ -13,8 +13,14 @@ from pathlib import Path
 import torch
 
 from ..backbones.frozen_clip import reuse_clip
-from ..models.base import BACKBONE_PREFIX, GroundingModel
-from .artifact import ArtifactError, from_pretrained, read_artifact_info, resolve_artifact
+from ..models.base import GroundingModel
+from .artifact import (
+    ArtifactError,
+    build_unloaded,
+    load_tensors_into,
+    read_artifact_info,
+    resolve_artifact,
+)
 
 
 class AdapterSet:
@@ -33,23 +39,25 @@ class AdapterSet:
     def add(self, name: str, source: str | Path) -> GroundingModel:
         if name in self.models:
             raise ValueError(f"an adapter named {name!r} is already loaded")
-        info = read_artifact_info(resolve_artifact(source))
         if self._clip is None:
-            model = from_pretrained(source, weights=self.weights, device=self.device)
+            model, info = build_unloaded(source, self.weights)
             self._clip, self._identity = model.backbone.clip, model.identity
+            # before any artifact writes its own BatchNorm statistics into the shared CLIP
             self._pristine = {k: v.detach().clone() for k, v in self._clip.named_buffers() if _is_bn_stat(k)}
         else:
-            ident = info.identity
+            ident = read_artifact_info(resolve_artifact(source)).identity
             if ident.arch != self._identity.arch:
                 raise ArtifactError(f"{source} is for backbone {ident.arch}, the set's CLIP is {self._identity.arch}")
             with reuse_clip(self._clip, self._identity):
-                model = from_pretrained(source, weights=self.weights, device=self.device)
+                model, info = build_unloaded(source, self.weights)
             if model.backbone.clip is not self._clip:
                 raise ArtifactError(
                     f"{source} was trained on CLIP weights {ident.weights or 'RANDOM'} (image size {ident.image_size}); "
                     f"the set's CLIP is {self._identity.weights or 'RANDOM'} (image size {self._identity.image_size}): "
                     "they cannot share one backbone"
                 )
+        load_tensors_into(model, info)
+        model = model.to(self.device).eval()
         buffers = {b for b in info.backbone_buffers}
         if buffers:  # loading wrote them into the shared CLIP: keep this adapter's copy
             self._statistics[name] = {k: v.detach().clone() for k, v in self._clip.named_buffers() if k in buffers}
@@ -97,4 +105,4 @@ def _is_bn_stat(name: str) -> bool:
     return name.rsplit(".", 1)[-1] in ("running_mean", "running_var", "num_batches_tracked")
 
 
-__all__ = ["AdapterSet", "BACKBONE_PREFIX"]
+__all__ = ["AdapterSet"]
