@@ -133,7 +133,11 @@ def test_a_multirun_over_every_experiment_runs_with_debug_smoke(tmp_path):
         cfg = OmegaConf.load(m.parent / "config.yaml")
         ran.add((cfg.task.name, cfg.backbone.name))
         metrics = json.loads(m.read_text())
+        if cfg.task.name == "rga":  # evaluated in the simulator: success per policy and scenario
+            assert "test/model/average/success" in metrics and "test/oracle/average/success" in metrics
+            continue
         assert any(k.startswith("test/") and k.endswith("/mIoU") for k in metrics)
         assert cfg.task.name != "rgs" or any(k.endswith("/J@1") for k in metrics)
-    assert {("res", "r50"), ("res", "r101"), ("res", "vitb16"), ("rgs", "r50"), ("rgs", "r101"), ("res", "tiny"), ("rgs", "tiny")} <= ran
+    assert {("res", "r50"), ("res", "r101"), ("res", "vitb16"), ("rgs", "r50"), ("rgs", "r101"), ("res", "tiny"), ("rgs", "tiny"),
+            ("rga", "r50"), ("rga", "tiny")} <= ran
     assert not list((tmp_path / "logs").glob("**/*.ckpt"))  # debug=smoke writes no checkpoints
