@@ -25,7 +25,7 @@ import torch
 
 from .. import __version__
 from ..backbones.frozen_clip import BackboneIdentity
-from ..checkpoint import META_KEY, CheckpointError, check_identity, read_checkpoint
+from ..checkpoint import META_KEY, CheckpointError, check_identity
 from ..models.base import BACKBONE_PREFIX, GroundingModel
 
 CONFIG_NAME = "adapter_config.json"
@@ -369,26 +369,12 @@ def export_checkpoint(
     """A groundgrasp Lightning checkpoint -> an artifact folder. The model is rebuilt on a random
     CLIP only to check every tensor name and shape; the artifact records the checkpoint's own
     backbone identity. Metrics default to the run's `test_metrics.json` when there is one."""
-    from ..factory import model_from_config
+    from .loading import model_from_lightning_checkpoint
 
     ckpt_path = Path(ckpt_path)
-    ckpt = read_checkpoint(ckpt_path)
+    # on a random CLIP: only the trainable tensors are wanted, checked against the config
+    model, ckpt = model_from_lightning_checkpoint(ckpt_path, None, check_weights=False)
     meta = ckpt[META_KEY]
-    if "model_config" not in meta:
-        raise ArtifactError(f"{ckpt_path} records no model config; it predates artifact export and cannot be converted")
-    cfg = json.loads(json.dumps(meta["model_config"]))
-    cfg["backbone"] = {**cfg["backbone"], "weights": None}
-    if "depth_weights" in cfg:
-        cfg["depth_weights"] = None
-    foreign = [k for k in ckpt["state_dict"] if not k.startswith("model.")]
-    if foreign:
-        raise ArtifactError(f"{ckpt_path}: state_dict keys outside the model: {foreign[:8]}")
-    state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
-    model = model_from_config(cfg)
-    result = model.load_state_dict(state, strict=False)
-    missing = [k for k in result.missing_keys if not k.startswith(BACKBONE_PREFIX)]
-    if missing or result.unexpected_keys:
-        raise ArtifactError(f"{ckpt_path} does not fit its own model config: missing {missing[:8]}, unexpected {result.unexpected_keys[:8]}")
     epoch, step = ckpt.get("epoch"), ckpt.get("global_step")
     return write_artifact(
         directory, artifact_tensors(model, dtype), task=model.task, model_class=type(model).__name__,

@@ -16,15 +16,22 @@ def load_model(source: str | Path, weights: str | None = "auto", device: str | t
     `.ckpt` (a pickle: load only checkpoints you trust; export them to artifacts to share)."""
     path = Path(source).expanduser()
     if path.is_file() and path.suffix == ".ckpt":
-        return _from_lightning_checkpoint(path, weights).to(device).eval()
+        return model_from_lightning_checkpoint(path, weights)[0].to(device).eval()
     return from_pretrained(source, weights=weights, device=device)
 
 
-def _from_lightning_checkpoint(path: Path, weights: str | None) -> GroundingModel:
+def model_from_lightning_checkpoint(path: Path, weights: str | None, check_weights: bool = True) -> tuple[GroundingModel, dict]:
+    """(model, checkpoint): the model a groundgrasp Lightning checkpoint records, on the CLIP
+    `weights` ("auto": the recorded ones), its trainable state loaded and every key checked."""
     from ..factory import model_from_config
 
     ckpt = read_checkpoint(path)
     meta = ckpt[META_KEY]
+    if "model_config" not in meta:
+        raise ArtifactError(f"{path} records no model config; it predates artifacts and cannot be converted")
+    foreign = [k for k in ckpt["state_dict"] if not k.startswith("model.")]
+    if foreign:
+        raise ArtifactError(f"{path}: state_dict keys outside the model: {foreign[:8]}")
     cfg = dict(meta["model_config"])
     if weights == "auto":
         weights = meta["backbone_identity"].get("weights")
@@ -32,10 +39,11 @@ def _from_lightning_checkpoint(path: Path, weights: str | None) -> GroundingMode
     if "depth_weights" in cfg:
         cfg["depth_weights"] = None  # trained weights follow
     model = model_from_config(cfg)
-    check_identity(model.identity, meta["backbone_identity"], str(path))
+    if check_weights:
+        check_identity(model.identity, meta["backbone_identity"], str(path))
     state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items()}
     result = model.load_state_dict(state, strict=False)
     missing = [k for k in result.missing_keys if not k.startswith(CHECKPOINT_BACKBONE_PREFIX.removeprefix("model."))]
     if missing or result.unexpected_keys:
         raise ArtifactError(f"{path}: missing {missing[:8]}, unexpected {result.unexpected_keys[:8]}")
-    return model
+    return model, ckpt

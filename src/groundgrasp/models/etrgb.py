@@ -253,12 +253,7 @@ class ETRGB(GroundingModel):
         self.config.update(
             depth=bool(depth),
             depth_weights=depth_weights,
-            dim=dim,
-            decoder_layers=decoder_layers,
-            decoder_heads=decoder_heads,
-            decoder_ffn_dim=decoder_ffn_dim,
-            decoder_dropout=decoder_dropout,
-            num_rotations=num_rotations,
+            num_rotations=num_rotations,  # (the decoder sizes are recorded by _build_decoder)
             head_channels=head_channels,
             head_dilations=head_dilations,
             head_groups=head_groups,
