@@ -23,15 +23,14 @@ task:
   scheduler:
     name: cosine
     warmup_steps: 100
-    time_budget_s: 440
 data:
   batch_size: 8
   eval_batch_size: 32
   synthetic:
     scenes: 800
 trainer:
-  max_epochs: 12
-  max_time: "00:00:07:20"
+  max_steps: 1000
+  max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
   precision: bf16-mixed
 channels_last: true

@@ -8,7 +8,7 @@
 # triples a step), a supervised disc of 4 px around the executed pixel (the paper's VPG-style
 # loss supervises the pixel alone: too sparse for minutes of training), learning rate 1e-3.
 defaults:
-  - override /backbone: tiny
+  - override /backbone: mini
   - override /task: rga
 
 threads: 2

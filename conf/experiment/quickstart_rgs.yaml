@@ -1,14 +1,14 @@
 # @package _global_
 # ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU in about 10 minutes:
 #   python src/train.py experiment=quickstart_rgs            (task.model.depth=false: w/o depth)
-# As the ETOG quickstart: a small random-weight CLIP (backbone=tiny), a 64-wide decoder, no
-# dropout, bf16 autocast, channels-last, a cosine schedule over a wall-clock budget; at 160 px,
+# As the ETOG quickstart: the mini CLIP pretrained here (backbone=mini, frozen), a 64-wide decoder,
+# no dropout, bf16 autocast, channels-last, a cosine schedule over a fixed number of steps; at 160 px,
 # because the depth branch (the release's ResNet-18 with a stride-1 first conv) costs 3x the rest
 # of a step; the mask loss with the Dice term at weight 1 (as ETOG; the release's 0.1 leaves the
 # mask empty for the first epochs of a short run). The depth encoder starts from random weights
 # (no ImageNet download is attempted).
 defaults:
-  - override /backbone: tiny
+  - override /backbone: mini
   - override /task: rgs
   - override /data: synthetic_ocid_vlg
 
@@ -28,7 +28,6 @@ task:
   scheduler:
     name: cosine
     warmup_steps: 100
-    time_budget_s: 440
   monitor: val/loss       # J@1 ties at 0 for the first epochs of a short run; keep the lowest loss
   monitor_mode: min
 data:
@@ -37,8 +36,8 @@ data:
   synthetic:
     scenes: 300
 trainer:
-  max_epochs: 20
-  max_time: "00:00:07:20"
+  max_steps: 450
+  max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 4
   precision: bf16-mixed
 channels_last: true

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from .backbones.frozen_clip import BackboneIdentity
+from .backbones.specs import get_backbone_spec
 
 META_KEY = "groundgrasp"
 CHECKPOINT_BACKBONE_PREFIX = "model.backbone.clip."
@@ -56,6 +57,15 @@ def check_identity(expected: BackboneIdentity, found: dict[str, Any], source: st
             )
     same_file = got.sha256 is not None and got.sha256 == expected.sha256
     same_source = (got.weights, got.sha256, got.random_seed) == (expected.weights, expected.sha256, expected.random_seed)
+    if not (same_file or same_source) and get_backbone_spec(got.arch).pretrained_tag == "bundled":
+        # A CLIP pretrained here is defined by its file: adapters trained on one are not models
+        # of another (OpenAI's weights, in contrast, are one thing in several file formats).
+        raise CheckpointError(
+            f"{source} was trained on the {got.arch} CLIP with sha256 {got.sha256} ({got.weights or 'RANDOM'}); "
+            f"the {got.arch} CLIP given here has sha256 {expected.sha256} ({expected.weights or 'RANDOM'}). "
+            f"Load it onto the weights it was trained on (backbone.weights=<that file>, or weights='auto'), "
+            "or train the adapter again on these"
+        )
     if not (same_file or same_source):
         warnings.warn(
             f"{source} was trained on {got.arch} weights {got.weights or 'RANDOM'} (sha256 {got.sha256}); "

@@ -17,7 +17,8 @@ DEFAULT_CONTEXT = {"res": 17, "rgs": 20, "rga": 20, "backbone": 17}
 def create_model(task: str, backbone: str, weights: str | None = None, **overrides: Any) -> GroundingModel:
     """Build the model for `task` ("res", "rgs", "rga", or "backbone" for the adapted CLIP alone).
 
-    `weights`: "openai", a local CLIP weight file, or None for random init (warns).
+    `weights`: "openai", "bundled" (the CLIPs pretrained here, e.g. backbone "mini"), a local
+    CLIP weight file, or None for random init (warns).
     Backbone settings (image_size, context_length, adapter_dim, ...) and model settings go in
     `overrides`; unknown names are an error.
     """

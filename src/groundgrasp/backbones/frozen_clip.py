@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import hashlib
+import json
 import logging
 import os
 import warnings
@@ -40,6 +41,75 @@ HOW_TO_GET_WEIGHTS = (
 
 class WeightsError(RuntimeError):
     """Backbone weights that cannot be found, read, or that belong to another architecture."""
+
+
+# CLIPs pretrained here (src/pretrain.py) and shipped with the package: backbone.weights=bundled.
+BUNDLED_DIR = Path(__file__).parent / "weights"
+PRETRAINED_FORMAT = "groundgrasp-pretrained-clip"
+
+
+def bundled_weight_file(arch: str) -> Path:
+    return BUNDLED_DIR / f"{arch}_clip.safetensors"
+
+
+def how_to_rebuild(arch: str, path: Path) -> str:
+    return (f"Rebuild it with `python src/pretrain.py out={path}` (pretrain=... picks the recipe; the shipped "
+            f"file's exact command and seed are in {bundled_weight_file(arch).with_suffix('.json').name} next to it), "
+            "or restore the shipped file with `git checkout -- src/groundgrasp/backbones/weights`.")
+
+
+def write_weight_file(state_dict: dict[str, torch.Tensor], out: Path, record: dict[str, Any]) -> str:
+    """Write a pretrained CLIP as float16 safetensors plus its JSON record (recipe, SHA-256),
+    each to a temporary file renamed into place: an interrupted run leaves no half-written file
+    where a later run would pick it up. Returns the file's SHA-256."""
+    from safetensors.torch import save_file
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to(torch.float16 if v.is_floating_point() else v.dtype).contiguous()
+               for k, v in state_dict.items()}
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    tmp_rec = out.with_name(f".{out.stem}.json.tmp-{os.getpid()}")
+    try:
+        save_file(tensors, str(tmp), metadata={"format": PRETRAINED_FORMAT, "arch": record["arch"]})
+        sha = sha256_of(tmp)
+        tmp_rec.write_text(json.dumps({**record, "sha256": sha, "file": out.name}, indent=2) + "\n")
+        os.replace(tmp, out)
+        os.replace(tmp_rec, out.with_suffix(".json"))  # a record that disagrees is caught by its sha256
+    finally:
+        tmp.unlink(missing_ok=True)
+        tmp_rec.unlink(missing_ok=True)
+    return sha
+
+
+def check_pretrained_record(spec: BackboneSpec, path: Path, sha: str) -> None:
+    """For a CLIP pretrained here: the file's own metadata and its JSON record must name this
+    architecture and config, and the record's SHA-256 must be the file's."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except Exception as e:
+        raise WeightsError(f"cannot read safetensors file {path} (truncated or corrupt?): {e}. {how_to_rebuild(spec.name, path)}") from e
+    if meta.get("format") != PRETRAINED_FORMAT:
+        if spec.pretrained_tag == "bundled":
+            raise WeightsError(f"{path} is not a CLIP pretrained by groundgrasp (no '{PRETRAINED_FORMAT}' metadata), "
+                               f"so it cannot be backbone={spec.name}'s weights. {how_to_rebuild(spec.name, path)}")
+        return
+    if meta.get("arch") != spec.name:
+        raise WeightsError(f"{path} holds a pretrained {meta.get('arch')!r} CLIP, not backbone={spec.name}; "
+                           f"pass backbone={meta.get('arch')} or another file. {how_to_rebuild(spec.name, path)}")
+    record_path = path.with_suffix(".json")
+    if not record_path.is_file():
+        raise WeightsError(f"{path} has no record {record_path.name} next to it (recipe and SHA-256). {how_to_rebuild(spec.name, path)}")
+    record = json.loads(record_path.read_text())
+    if record.get("sha256") != sha:
+        raise WeightsError(f"{path} does not match its record {record_path.name} (sha256 {sha[:12]}... vs recorded "
+                           f"{str(record.get('sha256'))[:12]}...): modified, half-copied or from another run. {how_to_rebuild(spec.name, path)}")
+    if record.get("open_clip_config") != spec.open_clip_config():
+        raise WeightsError(f"{path} was pretrained with another {spec.name} architecture than this groundgrasp's "
+                           f"(its record's open_clip_config differs). {how_to_rebuild(spec.name, path)}")
 
 
 @dataclass(frozen=True)
@@ -225,6 +295,29 @@ def _resolve_openai(spec: BackboneSpec) -> tuple[dict[str, torch.Tensor], str]:
     )
 
 
+def _bundled_specs() -> list[BackboneSpec]:
+    from .specs import BACKBONES
+
+    return [s for s in BACKBONES.values() if s.pretrained_tag == "bundled"]
+
+
+def _load_local(model: nn.Module, spec: BackboneSpec, path: Path) -> str:
+    """Load a local weight file into `model`; returns its SHA-256."""
+    if path.suffix == ".safetensors" and path.is_file() and not _looks_like_pickle_or_zip(path):
+        sha = sha256_of(path)
+        check_pretrained_record(spec, path, sha)
+    elif spec.pretrained_tag == "bundled":
+        if not path.is_file():
+            raise WeightsError(f"backbone weight file {str(path)!r} does not exist. {how_to_rebuild(spec.name, path)}")
+        raise WeightsError(f"{path} is not a safetensors file written by src/pretrain.py, which backbone={spec.name} "
+                           f"needs. {how_to_rebuild(spec.name, path)}")
+    else:
+        sha = None
+    sd = read_state_dict(path)
+    load_weights_into(model, spec, sd, str(path))
+    return sha or sha256_of(path)
+
+
 # CLIPs that load_clip hands out again instead of building a new one (see `reuse_clip`)
 _REUSABLE: contextvars.ContextVar[tuple[tuple[nn.Module, BackboneIdentity], ...]] = contextvars.ContextVar("reusable_clips", default=())
 
@@ -242,7 +335,7 @@ def reuse_clip(clip: nn.Module, identity: BackboneIdentity):
 
 
 def _reusable(spec: BackboneSpec, weights: str | None, image_size: int, random_seed: int):
-    source = weights if weights in (None, "openai") else str(Path(weights).expanduser().resolve())
+    source = weights if weights in (None, "openai", "bundled") else str(Path(weights).expanduser().resolve())
     for clip, ident in _REUSABLE.get():
         if ident.arch != spec.name or ident.weights != source:
             continue
@@ -257,7 +350,8 @@ def _reusable(spec: BackboneSpec, weights: str | None, image_size: int, random_s
 def load_clip(
     name: str, weights: str | None, image_size: int, context_length: int, random_seed: int = 0
 ) -> tuple[nn.Module, BackboneIdentity]:
-    """Build the CLIP for backbone `name` and load `weights` ("openai", a file path, or None).
+    """Build the CLIP for backbone `name` and load `weights` ("openai", "bundled" for the CLIPs
+    pretrained here and shipped with the package, a file path, or None).
 
     Random weights come from their own generator seeded with `random_seed`, so a checkpoint
     trained on a random backbone reloads onto the very same one.
@@ -288,11 +382,20 @@ def load_clip(
         sd, where = _resolve_openai(spec)
         load_weights_into(model, spec, sd, where)
         source = "openai"
+    elif weights == "bundled":
+        if spec.pretrained_tag != "bundled":
+            raise WeightsError(f"backbone={spec.name} has no bundled weights; only "
+                               f"{[s.name for s in _bundled_specs()]} do. {HOW_TO_GET_WEIGHTS}")
+        path = bundled_weight_file(spec.name)
+        if not path.is_file():
+            raise WeightsError(f"the bundled weights of backbone={spec.name} are missing: looked for {path}. "
+                               + how_to_rebuild(spec.name, path))
+        sha = _load_local(model, spec, path)
+        source = "bundled"
     else:
         path = Path(weights).expanduser().resolve()
-        sd = read_state_dict(path)
-        load_weights_into(model, spec, sd, str(path))
-        source, sha = str(path), sha256_of(path)
+        sha = _load_local(model, spec, path)
+        source = str(path)
     seed = random_seed if weights is None else None
     identity = BackboneIdentity(spec.name, image_size, context_length, source, sha, random_seed=seed)
     return model, identity

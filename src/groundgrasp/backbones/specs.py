@@ -16,6 +16,14 @@ _TINY_CONFIGS: dict[str, dict[str, Any]] = {
         "vision_cfg": {"image_size": 224, "layers": [1, 1, 1, 1], "width": 32, "patch_size": None},
         "text_cfg": _TINY_TEXT,
     },
+    # Pretrained here (python src/pretrain.py) and shipped: the tiny image tower, a narrower
+    # text tower (its 49,408-word token embedding is most of the file) and a 32-token context.
+    "mini": {
+        "embed_dim": 256,
+        "quick_gelu": True,
+        "vision_cfg": {"image_size": 224, "layers": [1, 1, 1, 1], "width": 32, "patch_size": None},
+        "text_cfg": {"context_length": 32, "vocab_size": 49408, "width": 96, "heads": 2, "layers": 6},
+    },
     "tiny_vit": {
         "embed_dim": 256,
         "quick_gelu": True,
@@ -29,7 +37,7 @@ _TINY_CONFIGS: dict[str, dict[str, Any]] = {
 class BackboneSpec:
     """What groundgrasp needs to know about one CLIP architecture."""
 
-    name: str  # our name: r50, r101, vitb16, tiny, tiny_vit
+    name: str  # our name: r50, r101, vitb16, mini, tiny, tiny_vit
     open_clip_name: str | None  # open_clip model config name (None: config kept here)
     kind: str  # "resnet" or "vit"
     # 1-based indices of the text blocks (and, for ViT, visual blocks) after which the adapter fuses
@@ -37,7 +45,7 @@ class BackboneSpec:
     visual_fusion_layers: tuple[int, ...] = (4, 8, 12)
     # OpenAI weight file names as the `clip` package caches them in ~/.cache/clip
     openai_filename: str | None = None
-    pretrained_tag: str | None = "openai"
+    pretrained_tag: str | None = "openai"  # "bundled": weights shipped with groundgrasp
     trainable_position_embeddings: bool = False  # the release trains them for ViT only
     aliases: tuple[str, ...] = field(default_factory=tuple)
 
@@ -63,6 +71,7 @@ BACKBONES: dict[str, BackboneSpec] = {
         trainable_position_embeddings=True,
         aliases=("ViT-B/16", "ViT-B-16", "vit_b16"),
     ),
+    "mini": BackboneSpec("mini", None, "resnet", text_fusion_layers=(2, 4, 6), pretrained_tag="bundled"),
     "tiny": BackboneSpec("tiny", None, "resnet", text_fusion_layers=(2, 4, 6), pretrained_tag=None),
     "tiny_vit": BackboneSpec(
         "tiny_vit",

@@ -171,8 +171,9 @@ def causal_mask(length: int, device, dtype=torch.float32) -> torch.Tensor:
     return torch.full((length, length), float("-inf"), device=device, dtype=dtype).triu_(1)
 
 
-def dense_attention_pool(pool: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """CLIP's attention pool run at every position (as CRIS does), then ReLU as the release does.
+def dense_attention_pool(pool: nn.Module, x: torch.Tensor, relu: bool = True) -> torch.Tensor:
+    """CLIP's attention pool run at every position (as CRIS does), then ReLU as the release does
+    (`relu=False`: the embeddings themselves, as pretraining contrasts them).
 
     The input is made contiguous and the projections are plain linear layers, so that bf16
     autocast does not turn them into batched matmuls (the release's bf16 slowdown).
@@ -191,8 +192,8 @@ def dense_attention_pool(pool: nn.Module, x: torch.Tensor) -> torch.Tensor:
     v = F.linear(tokens, pool.v_proj.weight, pool.v_proj.bias)
     q, k, v = (z.view(b, h * w, heads, c // heads).transpose(1, 2) for z in (q, k, v))
     out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, h * w, c)
-    out = F.linear(out, pool.c_proj.weight, pool.c_proj.bias)
-    return F.relu(out.transpose(1, 2).reshape(b, -1, h, w))
+    out = F.linear(out, pool.c_proj.weight, pool.c_proj.bias).transpose(1, 2).reshape(b, -1, h, w)
+    return F.relu(out) if relu else out
 
 
 def _broadcast(x: torch.Tensor, n: int) -> torch.Tensor:

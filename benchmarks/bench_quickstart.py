@@ -1,0 +1,124 @@
+"""The quickstarts over several seeds, on the pretrained mini CLIP and on its random init.
+
+Each run is `python src/train.py experiment=<name> seed=<s> <overrides>` in its own process
+(its own run folder under --runs-dir); the table takes each run's test_metrics.json, its wall
+time and peak RSS. Every quickstart trains a fixed number of steps, so the metrics of a seed
+are the same on any machine; only the times depend on it. Run it on an idle machine:
+
+    python benchmarks/bench_quickstart.py --rows etog,etog_random --seeds 0,1,2 \
+        --out benchmarks/results/quickstart_mini.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# ETRG-B: the model's and the random-object baseline's success on the same scenes, the model's grounding
+_RGA = [("model/average", "success"), ("model/average", "grounding"), ("random object/average", "success")]
+
+# row name -> (experiment, extra overrides, what to report: (split, metric) pairs)
+ROWS: dict[str, tuple[str, list[str], list[tuple[str, str]]]] = {
+    "etog": ("quickstart", [], [("val", "mIoU"), ("testA", "mIoU"), ("testB", "mIoU")]),
+    "etog_random": ("quickstart", ["backbone.weights=null"], [("val", "mIoU"), ("testA", "mIoU"), ("testB", "mIoU")]),
+    "etrga_depth": ("quickstart_rgs", [], [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")]),
+    "etrga_depth_random": ("quickstart_rgs", ["backbone.weights=null"], [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")]),
+    "etrga_no_depth": ("quickstart_rgs", ["task.model.depth=false"], [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")]),
+    "etrga_no_depth_random": ("quickstart_rgs", ["task.model.depth=false", "backbone.weights=null"],
+                              [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")]),
+    "etrgb": ("quickstart_rga", [], _RGA),
+    "etrgb_random": ("quickstart_rga", ["backbone.weights=null"], _RGA),
+}
+
+
+def cpu_flags() -> list[str]:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except OSError:
+        return []
+    flags = next((line.split(":", 1)[1].split() for line in out.splitlines() if line.startswith("Flags")), [])
+    return sorted(f for f in flags if f.startswith(("amx", "avx512")))
+
+
+def run_one(row: str, seed: int, runs_dir: Path, extra: list[str]) -> dict:
+    experiment, overrides, _ = ROWS[row]
+    out = runs_dir / f"{row}_seed{seed}"
+    cmd = [sys.executable, "src/train.py", f"experiment={experiment}", f"seed={seed}", f"hydra.run.dir={out}", *overrides, *extra]
+    print("+", " ".join(cmd), flush=True)
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(runs_dir / f"{row}_seed{seed}.log", "w"), stderr=subprocess.STDOUT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.monotonic() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed; see {runs_dir / f'{row}_seed{seed}.log'}")
+    metrics = json.loads((out / "test_metrics.json").read_text())
+    return {"seed": seed, "command": " ".join(cmd[1:]), "wall_s": round(wall, 1), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+            "test_metrics": metrics}
+
+
+def metric(run: dict, split: str, name: str) -> float:
+    m = run["test_metrics"]
+    table = m["splits"] if "splits" in m else m["scenarios"]  # task=rga: {policy: {scenario: ...}}
+    for part in split.split("/"):
+        table = table[part]
+    return float(table[name])
+
+
+def summarise(row: str, runs: list[dict]) -> dict:
+    out = {}
+    for split, name in ROWS[row][2]:
+        vals = [100 * metric(r, split, name) for r in runs]
+        out[f"{split}/{name}"] = {"mean": round(statistics.mean(vals), 2),
+                                  "std": round(statistics.stdev(vals), 2) if len(vals) > 1 else 0.0,
+                                  "values": [round(v, 2) for v in vals]}
+    out["wall_s_median"] = statistics.median(r["wall_s"] for r in runs)
+    return out
+
+
+def markdown(results: dict) -> str:
+    lines = []
+    for row, r in results["rows"].items():
+        cells = [f"{k} {v['mean']:.1f} ± {v['std']:.1f}" for k, v in r["summary"].items() if isinstance(v, dict)]
+        lines.append(f"| {row} | {len(r['runs'])} | " + " | ".join(cells) + f" | {r['summary']['wall_s_median']:.0f} s |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rows", default="etog,etog_random", help=f"comma-separated, from {sorted(ROWS)}")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--runs-dir", default="logs/bench_quickstart")
+    ap.add_argument("--out", default="benchmarks/results/quickstart_mini.json")
+    ap.add_argument("--extra", default="", help="overrides added to every run (space-separated)")
+    a = ap.parse_args()
+    rows = [r for r in a.rows.split(",") if r]
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; choose from {sorted(ROWS)}")
+    runs_dir = (ROOT / a.runs_dir).resolve()
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    out_path = ROOT / a.out
+    results = json.loads(out_path.read_text()) if out_path.is_file() else {"rows": {}}
+    results.update({"machine": {"cpu_flags": cpu_flags(), "cores": os.cpu_count(), "python": platform.python_version()}})
+    for row in rows:
+        runs = [run_one(row, int(s), runs_dir, a.extra.split()) for s in a.seeds.split(",")]
+        results["rows"][row] = {"runs": runs, "summary": summarise(row, runs)}
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(results, indent=2))
+        os.replace(tmp, out_path)  # the results so far survive an interrupted benchmark
+        print(markdown({"rows": {row: results["rows"][row]}}), flush=True)
+    print(markdown(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,18 @@
+# The recipe of the shipped mini CLIP (src/groundgrasp/backbones/weights/mini_clip.json records
+# the exact command, seed and figures of the file). Sized for a 2-core CPU.
+arch: mini
+seed: 0
+scenes: 2400            # training scenes of the pretraining stream (disjoint from every downstream scene)
+heldout_scenes: 240     # the zero-shot check's scenes: the next indices of the stream
+steps: 800
+batch_size: 32          # scenes per step; every object of them gives a region-text pair
+lr: 1.0e-3
+weight_decay: 0.1
+warmup_steps: 100
+grad_clip: 1.0
+image_sizes: [224, 160, 128]   # cycled per step: the sizes the quickstarts run the CLIP at
+loss_weights: [1.0, 1.0, 1.0]  # scene caption, object description, referring expression
+bf16: true
+workers: 2
+threads: 2
+log_every: 50

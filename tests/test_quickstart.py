@@ -1,0 +1,40 @@
+"""The quickstarts run on the shipped mini CLIP for a fixed number of steps: one seed, one result."""
+
+import json
+
+import pytest
+from conftest import compose
+
+from groundgrasp.training.run import train
+
+
+def _short(experiment: str, root, tmp, steps: int) -> list[str]:
+    return [
+        f"experiment={experiment}", f"data.root={root}", "data.synthetic.scenes=" + ("24" if experiment == "quickstart" else "16"),
+        "data.batch_size=4", "data.eval_batch_size=8", f"trainer.max_steps={steps}", "trainer.limit_val_batches=1",
+        "trainer.limit_test_batches=2", "logger=none", f"paths.log_dir={tmp}", "task.visualise.samples=0",
+        "task.scheduler.warmup_steps=2", "backbone.image_size=128",
+    ]
+
+
+@pytest.mark.parametrize("experiment", ["quickstart", "quickstart_rgs"])
+def test_quickstart_is_step_bounded_and_reproducible(experiment, synthetic_root, synthetic_ocid_root, tmp_path):
+    root = synthetic_root if experiment == "quickstart" else synthetic_ocid_root
+    cfg = compose(_short(experiment, root, tmp_path, 6), output_dir=tmp_path / "a")
+    assert cfg.backbone.name == "mini" and cfg.backbone.weights == "bundled"
+    assert cfg.trainer.max_time is None and cfg.task.scheduler.get("time_budget_s") is None, "a wall-clock schedule is back"
+    runs = []
+    for name in ("a", "b"):
+        cfg = compose(_short(experiment, root, tmp_path, 6), output_dir=tmp_path / name)
+        _, objects = train(cfg)
+        assert objects["trainer"].global_step == 6
+        runs.append(json.loads((tmp_path / name / "test_metrics.json").read_text())["splits"])
+    assert runs[0] == runs[1]
+    record = json.loads((tmp_path / "a" / "run_record.json").read_text())
+    assert record["backbone_identity"]["weights"] == "bundled" and record["backbone_identity"]["sha256"]
+
+
+def test_quickstart_rga_runs_on_the_mini_clip():
+    cfg = compose(["experiment=quickstart_rga"])
+    assert cfg.backbone.name == "mini" and cfg.backbone.weights == "bundled"
+    assert cfg.trainer.get("max_time") is None
