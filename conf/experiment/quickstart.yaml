@@ -1,11 +1,13 @@
 # @package _global_
 # ETOG on the bundled synthetic tabletop data, on a 2-core CPU in about 10 minutes:
 #   python src/train.py experiment=quickstart
-# Chosen to fit the budget: a small random-weight CLIP (backbone=tiny) at 224 px, a 64-wide
-# decoder, no dropout (attention dropout doubles a CPU step and a 7-minute run does not overfit),
-# bf16 autocast, channels-last, a cosine schedule over a wall-clock budget.
+# On the mini CLIP pretrained here (backbone=mini, frozen; backbone.weights=null gives the same
+# architecture with random weights, for contrast) at 224 px, a 64-wide decoder, no dropout
+# (attention dropout doubles a CPU step and a short run does not overfit), bf16 autocast,
+# channels-last, and a fixed number of steps with a cosine schedule over them: the same seed
+# gives the same numbers on any machine.
 defaults:
-  - override /backbone: tiny
+  - override /backbone: mini
   - override /task: res
   - override /data: synthetic_res
 

@@ -37,6 +37,8 @@ task:
       threshold: 0.4         # quality peaks strictly above this
       min_distance: 2
       grasp_height: 20.0
+    grasps_within_gt_mask: false   # true: decode grasps only on the ground-truth object (a diagnostic:
+                                   # the grasp head's J@1 when grounding is given)
   monitor: val/J@1
   monitor_mode: max
   visualise:

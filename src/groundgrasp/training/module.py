@@ -117,6 +117,8 @@ class GroundingTask(L.LightningModule):
             metrics["mask"].update(unletterbox_probs(probs, batch["inverse_affine"], sizes), batch["orig_mask"])
             if "grasp" in metrics:  # decode the grasps in original pixels, where the rectangles are
                 maps = unletterbox_maps(out.grasp, batch["inverse_affine"], sizes)
+                if self.metrics_cfg.get("grasps_within_gt_mask"):  # a diagnostic: grounding given
+                    maps = [np.concatenate([m[:1] * gt.cpu().numpy()[None], m[1:]]) for m, gt in zip(maps, batch["orig_mask"])]
                 preds = [self.decode(m, metrics["grasp"].any_of) for m in maps]
                 metrics["grasp"].update(preds, batch["grasps"])
         else:
