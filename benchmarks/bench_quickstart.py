@@ -49,17 +49,17 @@ def cpu_flags() -> list[str]:
     return sorted(f for f in flags if f.startswith(("amx", "avx512")))
 
 
-def run_one(row: str, seed: int, runs_dir: Path, extra: list[str]) -> dict:
+def run_one(row: str, seed: int, runs_dir: Path, extra: list[str], tag: str = "") -> dict:
     experiment, overrides, _ = ROWS[row]
-    out = runs_dir / f"{row}_seed{seed}"
+    out = runs_dir / f"{row}{tag}_seed{seed}"
     cmd = [sys.executable, "src/train.py", f"experiment={experiment}", f"seed={seed}", f"hydra.run.dir={out}", *overrides, *extra]
     print("+", " ".join(cmd), flush=True)
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(runs_dir / f"{row}_seed{seed}.log", "w"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=open(out.with_suffix(".log"), "w"), stderr=subprocess.STDOUT)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.monotonic() - t0
     if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed; see {runs_dir / f'{row}_seed{seed}.log'}")
+        raise RuntimeError(f"{' '.join(cmd)} failed; see {out.with_suffix('.log')}")
     metrics = json.loads((out / "test_metrics.json").read_text())
     return {"seed": seed, "command": " ".join(cmd[1:]), "wall_s": round(wall, 1), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
             "test_metrics": metrics}
@@ -75,7 +75,7 @@ def metric(run: dict, split: str, name: str) -> float:
 
 def summarise(row: str, runs: list[dict]) -> dict:
     out = {}
-    for split, name in ROWS[row][2]:
+    for split, name in ROWS[row.split("@")[0]][2]:
         vals = [100 * metric(r, split, name) for r in runs]
         out[f"{split}/{name}"] = {"mean": round(statistics.mean(vals), 2),
                                   "std": round(statistics.stdev(vals), 2) if len(vals) > 1 else 0.0,
@@ -99,6 +99,7 @@ def main() -> None:
     ap.add_argument("--runs-dir", default="logs/bench_quickstart")
     ap.add_argument("--out", default="benchmarks/results/quickstart_mini.json")
     ap.add_argument("--extra", default="", help="overrides added to every run (space-separated)")
+    ap.add_argument("--tag", default="", help="stored as row@tag (e.g. --tag 2x --extra trainer.max_steps=2000)")
     a = ap.parse_args()
     rows = [r for r in a.rows.split(",") if r]
     unknown = [r for r in rows if r not in ROWS]
@@ -110,13 +111,19 @@ def main() -> None:
     results = json.loads(out_path.read_text()) if out_path.is_file() else {"rows": {}}
     results.update({"machine": {"cpu_flags": cpu_flags(), "cores": os.cpu_count(), "python": platform.python_version()}})
     for row in rows:
-        runs = [run_one(row, int(s), runs_dir, a.extra.split()) for s in a.seeds.split(",")]
-        results["rows"][row] = {"runs": runs, "summary": summarise(row, runs)}
+        tag = f"@{a.tag}" if a.tag else ""
+        runs = [run_one(row, int(s), runs_dir, a.extra.split(), tag) for s in a.seeds.split(",")]
+        # merge with the row's earlier runs of other seeds (seeds may be run in several sessions)
+        if out_path.is_file():  # re-read: another benchmark may have written rows meanwhile
+            results["rows"] = {**json.loads(out_path.read_text())["rows"]}
+        earlier = [r for r in results["rows"].get(row + tag, {}).get("runs", []) if r["seed"] not in {x["seed"] for x in runs}]
+        runs = sorted(earlier + runs, key=lambda r: r["seed"])
+        results["rows"][row + tag] = {"runs": runs, "summary": summarise(row + tag, runs)}
         out_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = out_path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(results, indent=2))
         os.replace(tmp, out_path)  # the results so far survive an interrupted benchmark
-        print(markdown({"rows": {row: results["rows"][row]}}), flush=True)
+        print(markdown({"rows": {row + tag: results["rows"][row + tag]}}), flush=True)
     print(markdown(results))
 
 

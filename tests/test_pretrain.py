@@ -164,7 +164,7 @@ def test_artifact_refuses_other_mini_weights(smoke_weights, tmp_path):
     model = groundgrasp.create_model("res", "mini", weights="bundled", image_size=128, dim=64, decoder_ffn_dim=64)
     model.save_pretrained(tmp_path / "art")
     cfg = json.loads((tmp_path / "art" / "adapter_config.json").read_text())
-    assert cfg["backbone"]["identity"]["sha256"] == sha256_of(bundled_weight_file("mini"))
+    assert cfg["backbone_identity"]["sha256"] == sha256_of(bundled_weight_file("mini"))
     groundgrasp.from_pretrained(tmp_path / "art")  # "auto": the bundled CLIP it was trained on
     other = smoke_weights[0] / "a" / "mini_clip.safetensors"
     with pytest.raises(ArtifactError, match="trained on the mini CLIP with sha256"):

@@ -71,7 +71,9 @@ def write_weight_file(state_dict: dict[str, torch.Tensor], out: Path, record: di
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     tmp_rec = out.with_name(f".{out.stem}.json.tmp-{os.getpid()}")
     try:
-        save_file(tensors, str(tmp), metadata={"format": PRETRAINED_FORMAT, "arch": record["arch"]})
+        # One metadata entry: safetensors writes a metadata map in no fixed order, and the file's
+        # bytes (its SHA-256) must be the same on every run of a seed.
+        save_file(tensors, str(tmp), metadata={"groundgrasp": json.dumps({"format": PRETRAINED_FORMAT, "arch": record["arch"]}, sort_keys=True)})
         sha = sha256_of(tmp)
         tmp_rec.write_text(json.dumps({**record, "sha256": sha, "file": out.name}, indent=2) + "\n")
         os.replace(tmp, out)
@@ -90,6 +92,8 @@ def check_pretrained_record(spec: BackboneSpec, path: Path, sha: str) -> None:
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
+        if "groundgrasp" in meta:
+            meta = json.loads(meta["groundgrasp"])
     except Exception as e:
         raise WeightsError(f"cannot read safetensors file {path} (truncated or corrupt?): {e}. {how_to_rebuild(spec.name, path)}") from e
     if meta.get("format") != PRETRAINED_FORMAT:
