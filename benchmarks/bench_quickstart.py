@@ -29,6 +29,7 @@ _RGA = [("model/average", "success"), ("model/average", "grounding"), ("random o
 # row name -> (experiment, extra overrides, what to report: (split, metric) pairs)
 ROWS: dict[str, tuple[str, list[str], list[tuple[str, str]]]] = {
     "etog": ("quickstart", [], [("val", "mIoU"), ("testA", "mIoU"), ("testB", "mIoU")]),
+    "etog_tiny_random": ("quickstart", ["backbone=tiny"], [("val", "mIoU"), ("testA", "mIoU"), ("testB", "mIoU")]),
     "etog_random": ("quickstart", ["backbone.weights=null"], [("val", "mIoU"), ("testA", "mIoU"), ("testB", "mIoU")]),
     "etrga_depth": ("quickstart_rgs", [], [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")]),
     "etrga_depth_random": ("quickstart_rgs", ["backbone.weights=null"], [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")]),
