@@ -138,6 +138,6 @@ def test_a_multirun_over_every_experiment_runs_with_debug_smoke(tmp_path):
             continue
         assert any(k.startswith("test/") and k.endswith("/mIoU") for k in metrics)
         assert cfg.task.name != "rgs" or any(k.endswith("/J@1") for k in metrics)
-    assert {("res", "r50"), ("res", "r101"), ("res", "vitb16"), ("rgs", "r50"), ("rgs", "r101"), ("res", "tiny"), ("rgs", "tiny"),
-            ("rga", "r50"), ("rga", "tiny")} <= ran
+    assert {("res", "r50"), ("res", "r101"), ("res", "vitb16"), ("rgs", "r50"), ("rgs", "r101"), ("res", "mini"), ("rgs", "mini"),
+            ("rga", "r50"), ("rga", "mini")} <= ran
     assert not list((tmp_path / "logs").glob("**/*.ckpt"))  # debug=smoke writes no checkpoints
