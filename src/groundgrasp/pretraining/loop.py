@@ -34,6 +34,7 @@ from ..data.tokenizer import tokenize
 from ..modules.vl_adapter import causal_mask, dense_attention_pool
 from ..sim.catalogue import CATALOGUE, COLOURS
 from .pairs import (
+    PRETRAIN_STREAM,
     PretrainScene,
     object_description,
     referring_expression,
@@ -323,7 +324,7 @@ def pretrain(cfg: PretrainConfig, out: str | Path, recipe: dict[str, Any] | None
         "arch": cfg.arch, "open_clip_config": spec.open_clip_config(),
         "recipe": {**(recipe or {}), "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()}},
         "dtype": "float16", "scenes_rendered": {"train": len(train_scenes), "heldout": len(heldout)},
-        "scene_seeds": f"np.random.default_rng([{7_310_241}, {cfg.seed}, index]), index 0..{cfg.scenes + cfg.heldout_scenes - 1}",
+        "scene_seeds": f"np.random.default_rng([{PRETRAIN_STREAM}, {cfg.seed}, index]), index 0..{cfg.scenes + cfg.heldout_scenes - 1}",
         "zero_shot": zero_shot, "zero_shot_random_init": random_zero_shot,
         "history": history, "seconds": {"render": round(t_render, 1), "train": round(t_train, 1)},
         "threads": cfg.threads, "torch": torch.__version__,
