@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -29,7 +28,7 @@ from open_clip.loss import ClipLoss
 
 from ..backbones.frozen_clip import build_clip, write_weight_file
 from ..backbones.specs import get_backbone_spec
-from ..data.letterbox import CLIP_MEAN, CLIP_STD, letterbox_matrix
+from ..data.letterbox import letterbox_image, letterbox_mask
 from ..data.tokenizer import tokenize
 from ..modules.vl_adapter import causal_mask, dense_attention_pool
 from ..sim.catalogue import CATALOGUE, COLOURS
@@ -79,15 +78,11 @@ class PretrainConfig:
 # -- images and features --------------------------------------------------------------------
 
 def letterbox_batch(scenes: list[PretrainScene], size: int) -> tuple[torch.Tensor, list[np.ndarray]]:
-    """CLIP-normalised (B, 3, S, S) images and the letterboxed label maps (S, S)."""
-    pad = tuple(float(c) for c in CLIP_MEAN * 255)
-    images, labels = [], []
-    for s in scenes:
-        fwd, _ = letterbox_matrix(*s.rgb.shape[:2], size)
-        img = cv2.warpAffine(s.rgb, fwd, (size, size), flags=cv2.INTER_CUBIC, borderValue=pad)
-        images.append((img.astype(np.float32) / 255.0 - CLIP_MEAN) / CLIP_STD)
-        labels.append(cv2.warpAffine(s.labels, fwd, (size, size), flags=cv2.INTER_NEAREST, borderValue=0))
-    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous(), labels
+    """CLIP-normalised (B, 3, S, S) images and the letterboxed label maps (S, S), as the
+    downstream datasets letterbox their images and masks."""
+    images = [letterbox_image(s.rgb, size)[0] for s in scenes]
+    labels = [letterbox_mask(s.labels, size) for s in scenes]
+    return torch.from_numpy(np.stack(images)).contiguous(), labels  # NCHW: the layout the weights were trained in
 
 
 def dense_image_embeddings(clip: torch.nn.Module, images: torch.Tensor) -> torch.Tensor:
