@@ -205,6 +205,37 @@ def test_depth_off_removes_the_branch():
     assert out.grasp.shape == (2, 4, 128, 128)
 
 
+def test_object_pixel_weights_scale_only_the_object_pixels():
+    """mask_pos_weight / grasp_pos_weight multiply the loss of the object's (graspable) pixels only;
+    1 is the release's loss, exactly."""
+    import groundgrasp
+    from groundgrasp.models.etrg import GraspSynthesisOutput
+
+    g = torch.Generator().manual_seed(0)
+    logits, grasp = torch.randn(2, 1, 8, 8, generator=g), torch.randn(2, 4, 8, 8, generator=g)
+    mask = torch.zeros(2, 1, 8, 8)
+    mask[:, :, 2:4, 2:4] = 1
+    maps = torch.zeros(2, 4, 8, 8)
+    maps[:, :, 2:4, 2:4] = 0.5  # quality 0.5 on the same pixels: the graspable region
+    batch, out = {"mask": mask, "grasp_maps": maps}, GraspSynthesisOutput(logits, grasp, None)
+
+    def terms(**weights):
+        model = groundgrasp.create_model("rgs", "tiny", image_size=64, depth=False, dim=64, decoder_ffn_dim=64, **weights)
+        return model.loss_terms(out, batch)
+
+    release, weighted = terms(), terms(mask_pos_weight=5.0, grasp_pos_weight=3.0)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, mask, reduction="none")
+    assert torch.allclose(release["bce"], bce.mean())
+    assert torch.allclose(weighted["bce"], (bce * (1 + 4 * mask)).mean())
+    l1 = torch.nn.functional.smooth_l1_loss(grasp, maps, reduction="none")
+    for i, name in enumerate(("quality", "sin", "cos", "width")):
+        assert torch.allclose(release[name], l1[:, i].mean())
+        assert torch.allclose(weighted[name], (l1[:, i] * (1 + 2 * mask[:, 0])).mean())
+    assert torch.equal(release["dice"], weighted["dice"])  # Dice is left as it is
+    with pytest.raises(ValueError, match="task.model.mask_pos_weight must be > 0"):
+        terms(mask_pos_weight=0.0)
+
+
 @pytest.mark.parametrize("depth", ["true", "false"])
 def test_rgs_trains_evaluates_and_saves_pictures(synthetic_ocid_root, tmp_path, depth):
     from groundgrasp.training.run import evaluate, train

@@ -18,6 +18,8 @@ task:
     decoder_dropout: 0.1
     dice_weight: 0.1         # mask loss = BCE + 0.1 Dice
     grasp_weight: 1.0        # grasp maps: smooth-L1, weight 1 each (the release)
+    mask_pos_weight: 1.0     # BCE weight of the object's pixels (1: the release)
+    grasp_pos_weight: 1.0    # grasp-map L1 weight on the graspable region, target quality > 0.05 (1: the release)
   optimizer:
     name: adamw
     lr: 1.0e-4

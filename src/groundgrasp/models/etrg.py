@@ -103,12 +103,19 @@ class ETRGA(GroundingModel):
         decoder_dropout: float = 0.1,
         dice_weight: float = 0.1,
         grasp_weight: float = 1.0,
+        mask_pos_weight: float = 1.0,
+        grasp_pos_weight: float = 1.0,
     ):
+        for name, value in (("mask_pos_weight", mask_pos_weight), ("grasp_pos_weight", grasp_pos_weight)):
+            if not value > 0:
+                raise ValueError(f"task.model.{name} must be > 0 (1 = the release's unweighted loss), got {value}")
         backbone = {**backbone, "use_depth": bool(depth)}
         super().__init__(backbone)
-        self.config.update(depth=bool(depth), depth_weights=depth_weights, dice_weight=dice_weight, grasp_weight=grasp_weight)
+        self.config.update(depth=bool(depth), depth_weights=depth_weights, dice_weight=dice_weight, grasp_weight=grasp_weight,
+                           mask_pos_weight=mask_pos_weight, grasp_pos_weight=grasp_pos_weight)
         self.use_depth = bool(depth)
         self.dice_weight, self.grasp_weight = dice_weight, grasp_weight
+        self.mask_pos_weight, self.grasp_pos_weight = float(mask_pos_weight), float(grasp_pos_weight)
         self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
         self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=len(PROJECTOR_MAPS))
 
@@ -122,12 +129,23 @@ class ETRGA(GroundingModel):
         return GraspSynthesisOutput(mask, torch.cat([quality, sin, cos, width], dim=1), fc)
 
     def loss_terms(self, out: GraspSynthesisOutput, batch: dict) -> dict[str, torch.Tensor]:
-        """Unweighted: mask BCE and 1 - Dice, and the smooth-L1 of each grasp map."""
+        """Mask BCE and 1 - Dice, and the smooth-L1 of each grasp map (unweighted across terms).
+
+        The referred object covers under 1% of an OCID-VLG frame, so a short run collapses to "no
+        object anywhere" (BCE and the grasp maps' L1 are lowest there). `mask_pos_weight` weighs the
+        BCE's object pixels, `grasp_pos_weight` the grasp maps' pixels on the graspable region
+        (target quality > 0.05); both 1 = the release.
+        """
         logits = loss_precision(out.logits)
         mask = batch["mask"].to(logits.dtype)
         pred = loss_precision(out.grasp)
-        per_map = F.smooth_l1_loss(pred, batch["grasp_maps"].to(pred.dtype), reduction="none").mean(dim=(0, 2, 3))
-        terms = {"bce": F.binary_cross_entropy_with_logits(logits, mask), "dice": dice_loss(logits, mask)}
+        target = batch["grasp_maps"].to(pred.dtype)
+        per_pixel = F.smooth_l1_loss(pred, target, reduction="none")
+        if self.grasp_pos_weight != 1.0:
+            per_pixel = per_pixel * (1.0 + (self.grasp_pos_weight - 1.0) * (target[:, :1] > 0.05).to(pred.dtype))
+        per_map = per_pixel.mean(dim=(0, 2, 3))
+        pos_weight = None if self.mask_pos_weight == 1.0 else logits.new_tensor(self.mask_pos_weight)
+        terms = {"bce": F.binary_cross_entropy_with_logits(logits, mask, pos_weight=pos_weight), "dice": dice_loss(logits, mask)}
         return terms | dict(zip(GRASP_MAPS, per_map.unbind()))
 
     def loss(self, out: GraspSynthesisOutput, batch: dict) -> torch.Tensor:
