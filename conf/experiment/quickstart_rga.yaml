@@ -1,9 +1,9 @@
 # @package _global_
-# ETRG-B learnt by self-supervision in the simulator, on a 2-core CPU in about 15 minutes:
+# ETRG-B learnt by self-supervision in the simulator, on a 2-core CPU in about 11 minutes (AMX):
 #   python src/train.py experiment=quickstart_rga           (task.model.depth=true: with depth)
 # Online rounds of collection (2 processes) and training, a short replay, then the three
-# scenarios on 30 seeded cases each next to the oracle and random-object baselines.
-# Chosen for the budget: a small random-weight CLIP (backbone=tiny) on the heightmap resized to
+# scenarios on 50 seeded cases each next to the oracle and random-object baselines.
+# Chosen for the budget: the mini CLIP pretrained here (backbone=mini, frozen) on the heightmap resized to
 # 128 px, a 64-wide decoder and a 32-wide affordance head, bf16 autocast, no dropout, w/o depth (the depth branch's full-resolution ResNet-18
 # triples a step), a supervised disc of 4 px around the executed pixel (the paper's VPG-style
 # loss supervises the pixel alone: too sparse for minutes of training), learning rate 1e-3.

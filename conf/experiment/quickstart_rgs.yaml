@@ -5,8 +5,12 @@
 # no dropout, bf16 autocast, channels-last, a cosine schedule over a fixed number of steps; at 160 px,
 # because the depth branch (the release's ResNet-18 with a stride-1 first conv) costs 3x the rest
 # of a step; the mask loss with the Dice term at weight 1 (as ETOG; the release's 0.1 leaves the
-# mask empty for the first epochs of a short run). The depth encoder starts from random weights
-# (no ImageNet download is attempted).
+# mask empty for the first epochs of a short run). The referred object covers 0.7% of a frame:
+# with the release's unweighted losses a 450-step run predicts "no object" everywhere (test mIoU
+# and J@1 0.0), so the object's pixels weigh 50x in the mask BCE and in the grasp maps' L1
+# (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Two epochs of 225 batches, so
+# the last step is validated and can be the checkpoint that is tested. The depth encoder starts
+# from random weights (no ImageNet download is attempted).
 defaults:
   - override /backbone: mini
   - override /task: rgs
@@ -20,6 +24,8 @@ task:
   model:
     depth_weights: null
     dice_weight: 1.0
+    mask_pos_weight: 50.0
+    grasp_pos_weight: 50.0
     dim: 64
     decoder_ffn_dim: 64
     decoder_dropout: 0.0
@@ -38,6 +44,7 @@ data:
 trainer:
   max_steps: 450
   max_epochs: 1000        # never the bound: max_steps is
+  limit_train_batches: 225  # 2 epochs of 225 (of the 264 batches of 2,111 sentences): both validated
   limit_val_batches: 4
   precision: bf16-mixed
 channels_last: true
