@@ -65,7 +65,14 @@ def run_training(out: Path, overrides: list[str], seed: int) -> dict:
     metrics = json.loads((out / "test_metrics.json").read_text())
     params = json.loads((out / "run_record.json").read_text()).get("parameters", {})
     return {"seed": seed, "command": " ".join(cmd[1:]), "wall_s": round(wall, 1), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
-            "parameters": params, "test_metrics": metrics}
+            "machine": machine(), "parameters": params, "test_metrics": metrics}
+
+
+def machine() -> dict:
+    """Which CPU a run's wall time comes from (rows are run in several sessions, on different machines)."""
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").is_file() else platform.processor()
+    return {"cpu": model, "cpu_flags": cpu_flags(), "cores": os.cpu_count()}
 
 
 def metric(run: dict, split: str, name: str) -> float:
@@ -112,7 +119,7 @@ def main() -> None:
     runs_dir.mkdir(parents=True, exist_ok=True)
     out_path = ROOT / a.out
     results = json.loads(out_path.read_text()) if out_path.is_file() else {"rows": {}}
-    results.update({"machine": {"cpu_flags": cpu_flags(), "cores": os.cpu_count(), "python": platform.python_version()}})
+    results.update({"machine": {**machine(), "python": platform.python_version()}})  # the last writer's; each run has its own
     for row in rows:
         tag = f"@{a.tag}" if a.tag else ""
         runs = [run_one(row, int(s), runs_dir, a.extra.split(), tag) for s in a.seeds.split(",")]

@@ -1,5 +1,6 @@
 # @package _global_
-# ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU in about 10 minutes:
+# ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU in about 6 minutes with AMX (bf16); 15 min in fp32
+# on an AVX2-only EPYC with depth, 3.5 min without (README, "What the quickstarts reach"):
 #   python src/train.py experiment=quickstart_rgs            (task.model.depth=false: w/o depth)
 # As the ETOG quickstart: the mini CLIP pretrained here (backbone=mini, frozen), a 64-wide decoder,
 # no dropout, bf16 autocast, channels-last, a cosine schedule over a fixed number of steps; at 160 px,
