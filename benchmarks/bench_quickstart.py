@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import cpu_flags  # noqa: E402
+from machine import cpu_flags, cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,9 +70,7 @@ def run_training(out: Path, overrides: list[str], seed: int) -> dict:
 
 def machine() -> dict:
     """Which CPU a run's wall time comes from (rows are run in several sessions, on different machines)."""
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").is_file() else platform.processor()
-    return {"cpu": model, "cpu_flags": cpu_flags(), "cores": os.cpu_count()}
+    return {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count()}
 
 
 def metric(run: dict, split: str, name: str) -> float:

@@ -110,7 +110,7 @@ def measure(impl: str, target: str, mode: str, a, device: torch.device) -> dict:
     row = {"impl": impl, "target": target, "mode": mode, "train_batch": a.train_batch,
            "train_first_step_s": round(first, 4), "train_step_median_s": round(med, 5),
            "train_samples_per_s": round(a.train_batch / med, 2), "train_peak_mb": round(_peak_mb(device), 1),
-           "final_loss": float(loss)}
+           "final_loss": float(loss.detach())}
     del opt, batch
     model.eval()
     for n in a.infer_batches:
@@ -196,9 +196,9 @@ def machine(device: torch.device) -> dict:
         info.update(gpu=p.name, gpu_memory_mb=p.total_memory // 2**20, gpus=torch.cuda.device_count(),
                     cuda=torch.version.cuda, cudnn=torch.backends.cudnn.version())
     else:
-        from machine import cpu_flags
+        from machine import cpu_flags, cpu_model
 
-        info.update(cpu_flags=cpu_flags(), cores=os.cpu_count())
+        info.update(cpu=cpu_model(), cpu_flags=cpu_flags(), cores=os.cpu_count())
     return info
 
 

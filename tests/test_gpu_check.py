@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -30,7 +32,7 @@ def test_gpu_check_without_a_gpu_says_so():
     import torch
 
     if torch.cuda.is_available():
-        return  # on a GPU machine the full check would start; nothing to say
+        pytest.skip("a CUDA device is visible: the full check would start instead of refusing")
     proc = subprocess.run([sys.executable, "benchmarks/gpu_check.py", "--targets", "etog"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "no CUDA device is visible" in proc.stderr and "--dry-run" in proc.stderr

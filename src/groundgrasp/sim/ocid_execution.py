@@ -126,6 +126,7 @@ def rectangle_to_grasp(rect: Sequence[float], depth_m: np.ndarray, cam: Camera =
     z = max(float(centre[2]) - GRASP_DEPTH, Z_MIN)
     return ExecutablePose(Grasp(float(centre[0]), float(centre[1]), z, theta), width_m)
 
+
 SIDE_CLEARANCE_M = 0.01  # the rectangle's opening exceeds the object's width by about this on each side
 MAX_SIDE_PUSH_M = 0.045
 
