@@ -205,6 +205,36 @@ def test_depth_off_removes_the_branch():
     assert out.grasp.shape == (2, 4, 128, 128)
 
 
+def test_narrow_depth_encoder_keeps_the_grid_and_round_trips(tmp_path):
+    """depth_width narrows the depth ResNet-18 (same stages, same 1/16 grid); 64 stays the
+    release's torchvision ResNet-18 and takes its state dict; the width travels in the config."""
+    import torchvision
+
+    import groundgrasp
+    from groundgrasp.factory import model_from_config
+    from groundgrasp.models.etrg import DepthEncoder
+
+    release, narrow = DepthEncoder(64, None), DepthEncoder(64, None, width=16)
+    assert sum(p.numel() for p in release.parameters()) == 11_201_600
+    n_narrow = sum(p.numel() for p in narrow.parameters())
+    assert n_narrow < 11_201_600 / 12  # about (16/64)^2 of the weights
+    depth = torch.rand(2, 1, 96, 64)
+    assert release(depth).shape == narrow(depth).shape == (2, 6 * 4, 64)
+    resnet = torchvision.models.resnet18(weights=None)
+    torch.save(resnet.state_dict(), tmp_path / "r18.pth")
+    loaded = DepthEncoder(64, str(tmp_path / "r18.pth"))
+    assert loaded.pretrained and torch.equal(loaded.layer3[1].conv2.weight, resnet.layer3[1].conv2.weight)
+    with pytest.raises(ValueError, match="depth_width=16: ImageNet ResNet-18 weights fit only width 64"):
+        DepthEncoder(64, str(tmp_path / "r18.pth"), width=16)
+    with pytest.raises(ValueError, match="task.model.depth_width must be a multiple of 8"):
+        DepthEncoder(64, None, width=12)
+    model = groundgrasp.create_model("rgs", "tiny", image_size=64, depth_weights=None, depth_width=16, dim=64, decoder_ffn_dim=64)
+    assert model.parameter_summary()["depth"] == sum(p.numel() for p in model.depth_encoder.parameters())
+    rebuilt = model_from_config(model.config)
+    rebuilt.load_state_dict(model.state_dict())
+    assert rebuilt.depth_encoder.layer1[0].conv1.out_channels == 16
+
+
 def test_object_pixel_weights_scale_only_the_object_pixels():
     """mask_pos_weight / grasp_pos_weight multiply the loss of the object's (graspable) pixels only;
     1 is the release's loss, exactly."""

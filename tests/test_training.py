@@ -204,3 +204,23 @@ def test_emulated_bf16_is_named_before_a_slow_run(synthetic_root, tmp_path, monk
     caplog.clear()
     run.warn_if_bf16_is_emulated(compose(tiny_train_overrides(synthetic_root, tmp_path)))  # 32-true: silent
     assert not caplog.text
+
+
+@pytest.mark.parametrize("accelerator,has_bf16,chosen", [("cpu", True, "bf16-mixed"), ("cpu", False, "32-true"),
+                                                         ("cpu", None, "32-true"), ("gpu", False, "bf16-mixed")])
+def test_auto_precision_is_bf16_only_where_it_is_native(synthetic_root, tmp_path, monkeypatch, capsys,
+                                                        accelerator, has_bf16, chosen):
+    from groundgrasp.training import run
+
+    monkeypatch.setattr(run, "cpu_has_bf16", lambda: has_bf16)
+    cfg = compose(tiny_train_overrides(synthetic_root, tmp_path) + ["trainer.precision=auto", f"trainer.accelerator={accelerator}"])
+    run.resolve_auto_precision(cfg)
+    assert cfg.trainer.precision == chosen and f"trainer.precision=auto: {chosen}" in capsys.readouterr().out
+    fixed = compose(tiny_train_overrides(synthetic_root, tmp_path) + ["trainer.precision=bf16-mixed"])
+    run.resolve_auto_precision(fixed)
+    assert fixed.trainer.precision == "bf16-mixed"  # an explicit precision is left as it is
+    from omegaconf import OmegaConf
+
+    online = OmegaConf.create({"trainer": {"accelerator": accelerator, "precision": "32-true"}, "task": {"online": {"bf16": "auto"}}})
+    run.resolve_auto_precision(online)  # ETRG-B's collection rounds run on the CPU, whatever the trainer's device
+    assert online.task.online.bf16 is bool(has_bf16) and online.trainer.precision == "32-true"

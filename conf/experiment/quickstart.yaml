@@ -3,7 +3,8 @@
 #   python src/train.py experiment=quickstart
 # On the mini CLIP pretrained here (backbone=mini, frozen; backbone.weights=null gives the same
 # architecture with random weights, for contrast) at 224 px, a 64-wide decoder, no dropout
-# (attention dropout doubles a CPU step and a short run does not overfit), bf16 autocast,
+# (attention dropout doubles a CPU step and a short run does not overfit), bf16 autocast where
+# the CPU has bf16 arithmetic (else fp32: trainer.precision=auto),
 # channels-last, and a fixed number of steps with a cosine schedule over them: the same seed
 # gives the same numbers on any machine.
 defaults:
@@ -34,5 +35,5 @@ trainer:
   max_steps: 1000
   max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
-  precision: bf16-mixed
+  precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
 channels_last: true

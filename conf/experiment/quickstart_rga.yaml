@@ -32,7 +32,7 @@ task:
     batch_size: 16
     lr: 1.0e-3
     epsilon: [0.5, 0.2]
-    bf16: true
+    bf16: auto          # bf16 autocast in the collection rounds where the CPU has bf16 arithmetic
   optimizer:
     lr: 3.0e-4
   evaluation:
@@ -42,4 +42,4 @@ data:
   batch_size: 16
 trainer:
   max_epochs: 1
-  precision: bf16-mixed
+  precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true

@@ -1,17 +1,18 @@
 # @package _global_
-# ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU in about 6 minutes with AMX (bf16); 15 min in fp32
-# on an AVX2-only EPYC with depth, 3.5 min without (README, "What the quickstarts reach"):
+# ETRG-A on the bundled synthetic OCID-VLG, on a 2-core CPU (README, "What the quickstarts reach"):
 #   python src/train.py experiment=quickstart_rgs            (task.model.depth=false: w/o depth)
 # As the ETOG quickstart: the mini CLIP pretrained here (backbone=mini, frozen), a 64-wide decoder,
-# no dropout, bf16 autocast, channels-last, a cosine schedule over a fixed number of steps; at 160 px,
-# because the depth branch (the release's ResNet-18 with a stride-1 first conv) costs 3x the rest
-# of a step; the mask loss with the Dice term at weight 1 (as ETOG; the release's 0.1 leaves the
-# mask empty for the first epochs of a short run). The referred object covers 0.7% of a frame:
-# with the release's unweighted losses a 450-step run predicts "no object" everywhere (test mIoU
-# and J@1 0.0), so the object's pixels weigh 50x in the mask BCE and in the grasp maps' L1
-# (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Two epochs of 225 batches, so
-# the last step is validated and can be the checkpoint that is tested. The depth encoder starts
-# from random weights (no ImageNet download is attempted).
+# no dropout, bf16 autocast where the CPU has bf16 arithmetic (else fp32: trainer.precision=auto),
+# channels-last, a cosine schedule over a fixed number of steps; at 160 px. The depth branch is the
+# release's ResNet-18 (stride-1 first conv) at a quarter of its width (task.model.depth_width=16):
+# at full width it cost 5x the rest of a training step (3.4 vs 0.56 s per batch, fp32, 2 cores), at
+# width 16 0.6x; 900 steps at width 16 gave test J@1 22.8 where 450 at width 64 gave 8.8 (seed 0). The mask loss with the Dice term at weight 1 (as ETOG;
+# the release's 0.1 leaves the mask empty for the first epochs of a short run). The referred object
+# covers 0.7% of a frame: with the release's unweighted losses a 450-step run predicts "no object"
+# everywhere (test mIoU and J@1 0.0), so the object's pixels weigh 50x in the mask BCE and in the
+# grasp maps' L1 (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Four epochs of 225
+# batches, so the last step is validated and can be the checkpoint that is tested. The depth
+# encoder starts from random weights (no ImageNet download is attempted; none fits width 16).
 defaults:
   - override /backbone: mini
   - override /task: rgs
@@ -24,6 +25,7 @@ backbone:
 task:
   model:
     depth_weights: null
+    depth_width: 16
     dice_weight: 1.0
     mask_pos_weight: 50.0
     grasp_pos_weight: 50.0
@@ -43,9 +45,9 @@ data:
   synthetic:
     scenes: 300
 trainer:
-  max_steps: 450
+  max_steps: 900
   max_epochs: 1000        # never the bound: max_steps is
-  limit_train_batches: 225  # 2 epochs of 225 (of the 264 batches of 2,111 sentences): both validated
+  limit_train_batches: 225  # 4 epochs of 225 (of the 264 batches of 2,111 sentences): each validated
   limit_val_batches: 4
-  precision: bf16-mixed
+  precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
 channels_last: true

@@ -17,6 +17,7 @@ task:
   model:
     depth: true              # false: the paper's "w/o depth" row
     depth_weights: imagenet
+    depth_width: 64          # channels of the depth ResNet-18's first stage (64: the release; narrower is cheaper, random init)
     dim: 512
     decoder_layers: 3
     decoder_heads: 8
@@ -35,7 +36,7 @@ task:
     steps_per_round: 300
     batch_size: 32
     lr: 1.0e-4
-    bf16: false
+    bf16: false              # bf16 autocast in the collection rounds (CPU); auto: where the CPU has bf16 arithmetic
     epsilon: [0.5, 0.1]      # exploration probability, from round 1 to the last (round 0 explores only)
     oracle_prob: 0.25        # exploration grasps across the object's narrow side this often
     attempts_per_scene: 3

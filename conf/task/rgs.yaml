@@ -11,6 +11,7 @@ task:
   model:
     depth: true              # false: the paper's "w/o depth" rows (no depth branch, no depth tokens)
     depth_weights: imagenet  # ResNet-18 init: imagenet (torch hub cache or download; else random, warns), a path, or null
+    depth_width: 64          # channels of the depth ResNet-18's first stage (64: the release; narrower is cheaper, random init)
     dim: 512
     decoder_layers: 3
     decoder_heads: 8

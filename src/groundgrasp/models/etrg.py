@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 import torchvision
 from torch import nn
+from torchvision.models.resnet import BasicBlock
 
 from ..modules.decoder import dice_loss
 from .base import FrameFeatures, GroundingModel, loss_precision
@@ -56,21 +57,52 @@ def _imagenet_resnet18_state(weights: str | None) -> dict[str, torch.Tensor] | N
 
 class DepthEncoder(nn.Module):
     """The release's depth branch: a trainable ResNet-18 whose first conv is 3x3 stride 1, so that
-    it ends on the adapter's grid (26x26 at 416 px), then a 1x1 conv to the adapter width."""
+    it ends on the adapter's grid (26x26 at 416 px), then a 1x1 conv to the adapter width.
 
-    def __init__(self, out_dim: int = 64, weights: str | None = "imagenet"):
+    `width`: the channels of its first stage (64, doubling per stage: the release's ResNet-18).
+    A narrower one has the same depth and grid at about (width/64)^2 of the compute; the CPU
+    quickstarts use 16, because at 64 this branch costs 5x the rest of an ETRG-A training step on
+    the mini CLIP (3.4 vs 0.56 s per batch of 8 at 160 px, fp32, 2 cores). ImageNet weights exist
+    only for width 64."""
+
+    def __init__(self, out_dim: int = 64, weights: str | None = "imagenet", width: int = 64):
         super().__init__()
-        net = torchvision.models.resnet18(weights=None)
+        if not (isinstance(width, int) and width >= 8 and width % 8 == 0):
+            raise ValueError(f"task.model.depth_width must be a multiple of 8 and >= 8 (64: the release), got {width!r}")
+        if width != 64 and weights is not None:
+            raise ValueError(f"task.model.depth_width={width}: ImageNet ResNet-18 weights fit only width 64; "
+                             f"set task.model.depth_weights=null (random init) or depth_width=64")
         state = _imagenet_resnet18_state(weights)
-        if state is not None:
-            net.load_state_dict(state)
-        self.conv1 = nn.Conv2d(3, 64, kernel_size=3, stride=1, padding=1, bias=False)
-        nn.init.kaiming_normal_(self.conv1.weight, mode="fan_in", nonlinearity="relu")
-        self.bn1, self.relu, self.maxpool = net.bn1, net.relu, net.maxpool
-        self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
-        self.project = nn.Conv2d(512, out_dim, kernel_size=1, bias=False)
+        if width == 64:  # torchvision's ResNet-18 as the release builds it (and as earlier seeds drew it)
+            net = torchvision.models.resnet18(weights=None)
+            if state is not None:
+                net.load_state_dict(state)
+            self._stem_conv(width)  # created and registered here, after the ResNet: as earlier seeds drew it
+            self.bn1, self.relu, self.maxpool = net.bn1, net.relu, net.maxpool
+            self.layer1, self.layer2, self.layer3, self.layer4 = net.layer1, net.layer2, net.layer3, net.layer4
+        else:  # the same stages from torchvision's blocks, narrower
+            self._stem_conv(width)
+            self.bn1, self.relu = nn.BatchNorm2d(width), nn.ReLU(inplace=True)
+            self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+            stages, inplanes = [], width
+            for i, planes in enumerate((width, width * 2, width * 4, width * 8)):
+                stride = 1 if i == 0 else 2
+                down = None if stride == 1 else nn.Sequential(
+                    nn.Conv2d(inplanes, planes, kernel_size=1, stride=stride, bias=False), nn.BatchNorm2d(planes))
+                stages.append(nn.Sequential(BasicBlock(inplanes, planes, stride, down), BasicBlock(planes, planes)))
+                inplanes = planes
+            self.layer1, self.layer2, self.layer3, self.layer4 = stages
+            for m in nn.ModuleList(stages).modules():  # torchvision's ResNet init
+                if isinstance(m, nn.Conv2d):
+                    nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        self.project = nn.Conv2d(width * 8, out_dim, kernel_size=1, bias=False)
         nn.init.kaiming_normal_(self.project.weight, mode="fan_in", nonlinearity="relu")
         self.pretrained = state is not None
+
+    def _stem_conv(self, width: int) -> None:
+        """The stride-1 3x3 first conv that replaces ResNet's 7x7 stride 2 (random init)."""
+        self.conv1 = nn.Conv2d(3, width, kernel_size=3, stride=1, padding=1, bias=False)
+        nn.init.kaiming_normal_(self.conv1.weight, mode="fan_in", nonlinearity="relu")
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
         """(B, 1, H, W) normalised depth -> (B, (H/16)*(W/16), out_dim) tokens."""
@@ -96,6 +128,7 @@ class ETRGA(GroundingModel):
         backbone: dict[str, Any],
         depth: bool = True,
         depth_weights: str | None = "imagenet",
+        depth_width: int = 64,
         dim: int = 512,
         decoder_layers: int = 3,
         decoder_heads: int = 8,
@@ -111,12 +144,12 @@ class ETRGA(GroundingModel):
                 raise ValueError(f"task.model.{name} must be > 0 (1 = the release's unweighted loss), got {value}")
         backbone = {**backbone, "use_depth": bool(depth)}
         super().__init__(backbone)
-        self.config.update(depth=bool(depth), depth_weights=depth_weights, dice_weight=dice_weight, grasp_weight=grasp_weight,
+        self.config.update(depth=bool(depth), depth_weights=depth_weights, depth_width=depth_width, dice_weight=dice_weight, grasp_weight=grasp_weight,
                            mask_pos_weight=mask_pos_weight, grasp_pos_weight=grasp_pos_weight)
         self.use_depth = bool(depth)
         self.dice_weight, self.grasp_weight = dice_weight, grasp_weight
         self.mask_pos_weight, self.grasp_pos_weight = float(mask_pos_weight), float(grasp_pos_weight)
-        self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
+        self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights, depth_width) if depth else None
         self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=len(PROJECTOR_MAPS))
 
     def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None = None,

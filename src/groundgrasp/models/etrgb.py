@@ -216,6 +216,7 @@ class ETRGB(GroundingModel):
         backbone: dict[str, Any],
         depth: bool = True,
         depth_weights: str | None = "imagenet",
+        depth_width: int = 64,
         dim: int = 512,
         decoder_layers: int = 3,
         decoder_heads: int = 8,
@@ -253,6 +254,7 @@ class ETRGB(GroundingModel):
         self.config.update(
             depth=bool(depth),
             depth_weights=depth_weights,
+            depth_width=depth_width,
             num_rotations=num_rotations,  # (the decoder sizes are recorded by _build_decoder)
             head_channels=head_channels,
             head_dilations=head_dilations,
@@ -267,7 +269,7 @@ class ETRGB(GroundingModel):
         self.head_stride = head_stride
         self.background_weight = float(background_weight)
         self.depth_encoder = (
-            DepthEncoder(self.backbone.adapter.dim, depth_weights) if depth else None
+            DepthEncoder(self.backbone.adapter.dim, depth_weights, depth_width) if depth else None
         )
         # The shared decoder without the dynamic-kernel projector: ETRG-B scores from f_c itself.
         self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=None)

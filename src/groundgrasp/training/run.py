@@ -17,7 +17,7 @@ from typing import Any
 import hydra
 import lightning as L
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..checkpoint import CheckpointError, atomic_checkpoint_io, validate_checkpoint_file
 from .module import GroundingTask
@@ -79,9 +79,33 @@ def warn_if_bf16_is_emulated(cfg: DictConfig) -> None:
                     "slightly different numbers", trainer.get("precision"))
 
 
+def resolve_auto_precision(cfg: DictConfig) -> None:
+    """`trainer.precision=auto` (the quickstarts; ETRG-B's online rounds: `task.online.bf16=auto`):
+    bf16-mixed on a GPU or on a CPU with bfloat16 arithmetic, 32-true on any other CPU, where bf16
+    is emulated and about 2x slower. The choice is written into `cfg` (and so into the run's
+    config.yaml) and printed: the numbers of a seed are those of the precision that ran."""
+    trainer = cfg.get("trainer") or {}
+    online = (cfg.get("task") or {}).get("online") or {}
+    if str(trainer.get("precision", "")) != "auto" and str(online.get("bf16", "")) != "auto":
+        return
+    accelerator = str(trainer.get("accelerator", "cpu"))
+    on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
+    bf16 = not on_cpu or bool(cpu_has_bf16())
+    why = "a GPU" if not on_cpu else ("a CPU with bfloat16 arithmetic" if bf16
+                                      else "a CPU without bfloat16 arithmetic (no avx512_bf16 / amx_bf16 flag)")
+    with open_dict(cfg):
+        if str(trainer.get("precision", "")) == "auto":
+            cfg.trainer.precision = "bf16-mixed" if bf16 else "32-true"
+            print(f"trainer.precision=auto: {cfg.trainer.precision} on {why}", flush=True)
+        if str(online.get("bf16", "")) == "auto":  # the online rounds run on the CPU, whatever trains after them
+            cfg.task.online.bf16 = bool(cpu_has_bf16())
+            print(f"task.online.bf16=auto: {cfg.task.online.bf16} (CPU bfloat16 arithmetic: {cpu_has_bf16()})", flush=True)
+
+
 def _prepare_run(cfg: DictConfig) -> Path:
     """What every run does first: refuse unimplemented tasks, set threads and seeds, make the run folder."""
     _check_task(cfg)
+    resolve_auto_precision(cfg)
     warn_if_bf16_is_emulated(cfg)
     _setup_threads(cfg)
     L.seed_everything(cfg.seed, workers=True)
