@@ -73,7 +73,7 @@ class DepthEncoder(nn.Module):
             raise ValueError(f"task.model.depth_width={width}: ImageNet ResNet-18 weights fit only width 64; "
                              f"set task.model.depth_weights=null (random init) or depth_width=64")
         state = _imagenet_resnet18_state(weights)
-        if width == 64:  # torchvision's ResNet-18 as the release builds it (and as earlier seeds drew it)
+        if width == 64:  # torchvision's ResNet-18, as the release builds it
             net = torchvision.models.resnet18(weights=None)
             if state is not None:
                 net.load_state_dict(state)
