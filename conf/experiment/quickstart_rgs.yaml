@@ -6,13 +6,14 @@
 # channels-last, a cosine schedule over a fixed number of steps; at 160 px. The depth branch is the
 # release's ResNet-18 (stride-1 first conv) at a quarter of its width (task.model.depth_width=16):
 # at full width it cost 5x the rest of a training step (3.4 vs 0.56 s per batch, fp32, 2 cores), at
-# width 16 0.6x; 900 steps at width 16 gave test J@1 22.8 where 450 at width 64 gave 8.8 (seed 0). The mask loss with the Dice term at weight 1 (as ETOG;
-# the release's 0.1 leaves the mask empty for the first epochs of a short run). The referred object
-# covers 0.7% of a frame: with the release's unweighted losses a 450-step run predicts "no object"
-# everywhere (test mIoU and J@1 0.0), so the object's pixels weigh 50x in the mask BCE and in the
-# grasp maps' L1 (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Four epochs of 225
-# batches, so the last step is validated and can be the checkpoint that is tested. The depth
-# encoder starts from random weights (no ImageNet download is attempted; none fits width 16).
+# width 16 0.6x; 900 steps at width 16 gave test J@1 22.8 where 450 at width 64 gave 8.8 (seed 0).
+# The mask loss with the Dice term at weight 1 (as ETOG; the release's 0.1 leaves the mask empty
+# for the first epochs of a short run). The referred object covers 0.7% of a frame: with the
+# release's unweighted losses a 450-step run predicts "no object" everywhere (test mIoU and J@1
+# 0.0), so the object's pixels weigh 50x in the mask BCE and in the grasp maps' L1
+# (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Four epochs of 225 batches, so
+# the last step is validated and can be the checkpoint that is tested. The depth encoder starts
+# from random weights (no ImageNet download is attempted; none fits width 16).
 defaults:
   - override /backbone: mini
   - override /task: rgs
