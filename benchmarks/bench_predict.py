@@ -36,8 +36,11 @@ MODES = {  # name: (bf16, channels_last, compile)
     "bf16_cl": (True, True, False),
     "bf16_cl_compile": (True, True, True),
 }
-CONTEXT = {"etog": 17, "etrg": 20}
-TASK = {"etog": "res", "etrg": "rgs"}
+CONTEXT = {"etog": 17, "etrg": 20, "etrg_w16": 20}
+TASK = {"etog": "res", "etrg": "rgs", "etrg_w16": "rgs"}
+# etrg_w16: ETRG-A with its depth branch at a quarter width (task.model.depth_width=16, the CPU
+# quickstart's), to measure what the release's full-width depth branch costs; not the release's model
+MODEL_KWARGS = {"etog": {}, "etrg": {"depth_weights": None}, "etrg_w16": {"depth_weights": None, "depth_width": 16}}
 
 
 def _pct(xs, q):
@@ -58,13 +61,13 @@ def worker_ours(args) -> dict:
 
     bf16, cl, compile_ = MODES[args.mode]
     torch.manual_seed(0)
-    model = create_model(TASK[args.target], "r50", image_size=args.size, **({"depth_weights": None} if args.target == "etrg" else {}))
+    model = create_model(TASK[args.target], "r50", image_size=args.size, **MODEL_KWARGS[args.target])
     reference = Predictor(model, precision="fp32")
     predictor = Predictor(model, precision="bf16" if bf16 else "fp32", channels_last=cl, compile=compile_)
     out = {}
     for n in (1, 8):
         rgb, depth, sentences = _inputs(args.size, n, CONTEXT[args.target])
-        d = depth if args.target == "etrg" else None
+        d = depth if TASK[args.target] == "rgs" else None
         text = sentences[0] if n == 1 else sentences
         batch, *_ = predictor.prepare(rgb, text, d)
         t_first = time.perf_counter()
@@ -126,7 +129,7 @@ def artifact_sizes(size: int) -> dict:
 
     out = {}
     for target in ("etog", "etrg"):
-        model = create_model(TASK[target], "r50", image_size=size, **({"depth_weights": None} if target == "etrg" else {}))
+        model = create_model(TASK[target], "r50", image_size=size, **MODEL_KWARGS[target])
         with tempfile.TemporaryDirectory() as tmp:
             a32 = model.save_pretrained(Path(tmp) / "fp32") / "adapter_model.safetensors"
             a16 = model.save_pretrained(Path(tmp) / "bf16", dtype="bfloat16") / "adapter_model.safetensors"
@@ -166,7 +169,7 @@ def main() -> None:
         for mode in args.modes.split(","):
             runs.append(("ours", target, mode))
             has_release = args.release_dir if target == "etog" else args.release_rgs_dir
-            if has_release and mode in ("fp32", "bf16"):
+            if has_release and mode in ("fp32", "bf16") and target in ("etog", "etrg"):
                 runs.insert(len(runs) - 1, ("release", target, mode))
     results = []
     for impl, target, mode in runs:
