@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -30,6 +29,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
+from machine import cpu_flags, cpu_model  # noqa: E402
+
 MODES = {  # name: (bf16, channels_last, compile)
     "fp32": (False, False, False),
     "bf16": (True, False, False),
@@ -195,7 +196,7 @@ def main() -> None:
               f"{extra}; 8 sentences p50 {b8['forward_p50_ms']:.0f} ms", flush=True)
     report = {
         "benchmark": f"inference latency, RN50 at {args.size} px, random weights, batch 1 and 8 sentences for one image",
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": args.threads,
+        "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count(), "threads": args.threads,
                     "torch": torch.__version__},
         "calls": args.calls, "warmup": args.warmup,
         "results": results,
