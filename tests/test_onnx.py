@@ -136,3 +136,52 @@ def test_aoti_package_runs_in_a_new_process_without_compiling(tmp_path):
         load_exported(tmp_path / "bad.pt2")
     with pytest.raises(OnnxExportError, match=r"a \.onnx or a \.pt2"):
         load_exported(tmp_path / "model.bin")
+
+
+def test_quantize_onnx_writes_an_int8_graph_calibrated_on_the_users_frames(exported):
+    """`quantize-onnx` with a JSON-lines list of frames: an int8 QDQ graph that keeps the model's
+    metadata, predicts through Predictor, and stays near fp32; bad lists are refused."""
+    import onnx
+
+    from groundgrasp.onnx_export import OnnxExportError, load_onnx, quantize_onnx
+
+    model, path, tmp = exported
+    rng = np.random.default_rng(3)
+    lines = []
+    for i in range(4):  # frames in the formats a robot writes: an RGB PNG and a millimetre depth PNG
+        rgb = rng.integers(0, 255, (96, 150, 3), dtype=np.uint8)
+        cv2.imwrite(str(tmp / f"cal{i}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(tmp / f"cal{i}_depth.png"), rng.integers(500, 1000, (96, 150)).astype(np.uint16))
+        lines.append(json.dumps({"image": f"cal{i}.png", "text": "the red mug", "depth": f"cal{i}_depth.png"}))
+    (tmp / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    out = tmp / "etrg.int8.onnx"
+    run = subprocess.run([sys.executable, "-m", "groundgrasp.hub", "quantize-onnx", str(path), str(out),
+                          "--calibration", str(tmp / "frames.jsonl")], env=ENV, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "calibrated on 4 frames" in run.stdout
+    # int8 weights for the image encoders (the CLIP image tower, the depth branch), fp32 elsewhere
+    encoders = ("model.backbone.clip.visual", "model.depth_encoder")
+    source = onnx.load(str(path)).graph
+    encoder_convs = {n.input[1] for n in source.node if n.op_type == "Conv" and n.input[1].startswith(encoders)}
+    graph = onnx.load(str(out)).graph
+    int8 = {t.name.removesuffix("_quantized") for t in graph.initializer if t.data_type == onnx.TensorProto.INT8}
+    assert len(encoder_convs) >= 10 and encoder_convs <= int8
+    assert all(name.startswith(encoders) for name in int8), sorted(n for n in int8 if not n.startswith(encoders))[:5]
+    int8 = load_onnx(out)
+    assert int8.quantization["calibration_frames"] == 4 and int8.quantization["quantized_nodes"] >= len(encoder_convs)
+    assert int8.task == "rgs" and int8.use_depth
+    assert load_onnx(path).quantization is None
+    rgb = rng.integers(0, 255, (96, 150, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 1.0, (96, 150)).astype(np.float32)
+    a, b = Predictor(load_onnx(path))(rgb, "the red mug", depth=depth), Predictor(int8)(rgb, "the red mug", depth=depth)
+    assert a.probability.shape == b.probability.shape
+    assert np.corrcoef(a.probability.ravel(), b.probability.ravel())[0, 1] > 0.9  # near fp32, not equal
+    with pytest.raises(OnnxExportError, match="already quantised"):
+        quantize_onnx(out, tmp / "twice.onnx", [])
+    with pytest.raises(OnnxExportError, match=r"calibration feed 0 has inputs"):
+        quantize_onnx(path, tmp / "bad.onnx", [{"image": np.zeros((1, 3, 64, 64), np.float32)}])
+    (tmp / "broken.jsonl").write_text('{"image": "cal0.png", "text": "a"}\nnot json\n')
+    run = subprocess.run([sys.executable, "-m", "groundgrasp.hub", "quantize-onnx", str(path), str(tmp / "x.onnx"),
+                          "--calibration", str(tmp / "broken.jsonl")], env=ENV, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "broken.jsonl, line 2: not JSON" in run.stderr
+    assert not (tmp / "x.onnx").exists() and not list(tmp.glob(".x.onnx*"))

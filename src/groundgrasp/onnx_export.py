@@ -3,6 +3,7 @@ by PyTorch, so that a restarted process pays no compile), as `Predictor` backend
 
     python -m groundgrasp.hub export-onnx <artifact or .ckpt> model.onnx
     python -m groundgrasp.hub export-aoti <artifact or .ckpt> model.pt2
+    python -m groundgrasp.hub quantize-onnx model.onnx model.int8.onnx --calibration frames.jsonl
     Predictor(load_exported("model.onnx"))      # or Predictor(model, backend="onnxruntime")
     python src/predict.py ckpt=model.pt2 image=... text=...
 
@@ -11,6 +12,11 @@ model's own image size and context length (the frozen CLIP included: an ONNX fil
 model, unlike an artifact); several sentences run as several calls. The model's config and
 backbone identity travel in the file's metadata, so the runtime side letterboxes, tokenises and
 decodes exactly as the PyTorch side does. Tested: outputs equal PyTorch fp32 within 1e-3.
+
+`quantize_onnx` turns an exported fp32 graph into an int8 one (ONNX Runtime's static QDQ
+quantisation: per-channel int8 weights, uint8 activations with ranges calibrated on frames the
+user supplies), for CPUs where int8 arithmetic is the fastest they have; its agreement with fp32
+is a measurement (`benchmarks/bench_onnx_int8.py`), not a guarantee.
 """
 
 from __future__ import annotations
@@ -83,6 +89,138 @@ def export_onnx(model, out: str | Path, opset: int = 18) -> Path:
     return out
 
 
+# What goes int8: the convolutions and matrix products of the two image encoders, the frozen
+# CLIP's image tower and the depth branch: most of a forward's arithmetic. The text tower, the
+# adapter, the decoder and the projector (whose kernel is computed from the sentence) stay fp32, as
+# do LayerNorm, Softmax and the resampling. Measured on an ETRG-A trained on the mini CLIP (64
+# validation frames, mask IoU against fp32): 0.964 for the encoders, 0.957 with every
+# Conv/MatMul/Gemm; the depth branch alone 0.9999.
+QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
+QUANTIZED_SCOPES = ("model.backbone.clip.visual", "model.depth_encoder")
+
+
+def _scopes(node) -> list[str]:
+    """The module paths a node of a `torch.onnx.export(dynamo=True)` graph came from."""
+    import ast
+
+    for prop in node.metadata_props:
+        if prop.key == "pkg.torch.onnx.name_scopes":
+            return list(ast.literal_eval(prop.value))
+    return []
+
+
+def calibration_feeds(model, frames: list[dict[str, Any]], base: Path | None = None) -> list[dict[str, np.ndarray]]:
+    """ONNX input feeds for `frames` ({"image": path or array, "text": str, "depth": path or
+    array}), made by `Predictor.prepare`, the same letterbox and tokeniser as deployment.
+    Relative paths are taken from `base`."""
+    from .inference import Predictor
+
+    predictor = Predictor(model)
+    feeds = []
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, dict) or "image" not in frame or "text" not in frame:
+            raise ValueError(f"calibration frame {i}: expected {{'image': ..., 'text': ..., 'depth': ...}}, got {frame!r}")
+        def resolve(v):
+            return base / v if base is not None and isinstance(v, str) and not Path(v).is_absolute() else v
+        batch, *_ = predictor.prepare(resolve(frame["image"]), str(frame["text"]), resolve(frame.get("depth")))
+        feed = {"image": batch["image"].float().numpy(), "tokens": batch["tokens"][:1].long().numpy()}
+        if getattr(model, "use_depth", False):
+            feed["depth"] = batch["depth"].float().numpy()
+        feeds.append(feed)
+    return feeds
+
+
+def read_calibration_list(path: str | Path) -> list[dict[str, Any]]:
+    """A JSON-lines file, one frame per line: {"image": ..., "text": ..., "depth": ...}."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise OnnxExportError(f"calibration list {path} does not exist (one JSON object per line: "
+                              '{"image": "rgb.png", "text": "the red mug", "depth": "depth.png"})')
+    frames = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                frames.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise OnnxExportError(f"{path}, line {n}: not JSON ({e})") from e
+    if not frames:
+        raise OnnxExportError(f"calibration list {path} has no frames")
+    return frames
+
+
+def quantize_onnx(src: str | Path, out: str | Path, feeds: list[dict[str, np.ndarray]],
+                  scopes: tuple[str, ...] | None = QUANTIZED_SCOPES) -> Path:
+    """Write the int8 (QDQ) version of the fp32 groundgrasp ONNX file `src`, its activation
+    ranges calibrated (min-max) on `feeds` (e.g. `calibration_feeds`); returns its path.
+    `scopes`: the module paths whose Conv / MatMul / Gemm go int8 (None: all of them). The
+    metadata is kept, with a "quantization" record added.
+
+    Weights are int8 per channel with 7 bits of range (`reduce_range`): x86 CPUs without VNNI
+    compute uint8 x int8 products with an instruction that saturates on full-range weights (ONNX
+    Runtime's documentation); on this AVX2 CPU full range gave mask IoU 0.922 against 0.964."""
+    import logging
+
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+
+    src_model = OnnxModel(src)  # refuses a missing or foreign file with its reason
+    if "quantization" in src_model.meta:
+        raise OnnxExportError(f"{src} is already quantised ({src_model.meta['quantization']['format']})")
+    out = Path(out).expanduser()
+    if out.suffix != ".onnx":
+        raise OnnxExportError(f"{out}: an ONNX file should end in .onnx")
+    if not feeds:
+        raise OnnxExportError("quantize_onnx needs at least one calibration frame")
+    expected = {arg.name: tuple(arg.shape) for arg in src_model.session.get_inputs()}
+    for i, feed in enumerate(feeds):
+        got = {k: tuple(v.shape) for k, v in feed.items()}
+        if got != expected:
+            raise OnnxExportError(f"calibration feed {i} has inputs {got}; {src} takes {expected}")
+
+    class _Reader(CalibrationDataReader):
+        def __init__(self):
+            self._it = iter(feeds)
+
+        def get_next(self):
+            return next(self._it, None)
+
+    graph = onnx.load(str(src_model.path), load_external_data=False).graph
+    candidates = [n for n in graph.node if n.op_type in QUANTIZED_OPS]
+    if scopes is None:
+        exclude = []
+    else:  # the graph as exported: ONNX Runtime's pre-processing would rename nodes and drop their scopes
+        exclude = [n.name for n in candidates if not any(s.startswith(tuple(scopes)) for s in _scopes(n))]
+        if len(exclude) == len(candidates):
+            raise OnnxExportError(f"{src}: no Conv / MatMul / Gemm node comes from {list(scopes)}: nothing to quantise "
+                                  "(was it exported by this version's export-onnx?)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    quiet = logging.getLogger().level
+    try:
+        logging.getLogger().setLevel(logging.ERROR)  # its advice to pre-process, one line per call
+        quantize_static(str(src_model.path), str(tmp), _Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        reduce_range=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
+                        op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=exclude)
+        proto = onnx.load(str(tmp))
+        meta = {**src_model.meta, "quantization": {
+            "format": "int8 QDQ (ONNX Runtime static quantisation; weights per channel, 7-bit range)",
+            "ops": list(QUANTIZED_OPS), "scopes": None if scopes is None else list(scopes),
+            "quantized_nodes": len(candidates) - len(exclude), "calibration": "min-max", "calibration_frames": len(feeds)}}
+        del proto.metadata_props[:]
+        proto.metadata_props.add(key=METADATA_KEY, value=json.dumps(meta, default=str))
+        onnx.save(proto, str(tmp))
+        tmp.replace(out)
+    finally:
+        logging.getLogger().setLevel(quiet)
+        tmp.unlink(missing_ok=True)
+    return out
+
+
 class _Backbone:
     def __init__(self, image_size: int, context_length: int, arch: str):
         self.image_size, self.context_length, self.arch = image_size, context_length, arch
@@ -102,6 +240,7 @@ class _ExportedModel:
         bb = self.config["backbone"]
         self.backbone = _Backbone(int(bb["image_size"]), int(bb["context_length"]), str(bb["name"]))
         self.use_depth = "depth" in meta["inputs"]
+        self.quantization = meta.get("quantization")  # None: the fp32 graph
 
     def eval(self):
         return self

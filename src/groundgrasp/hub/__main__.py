@@ -4,6 +4,7 @@
     python -m groundgrasp.hub convert-official best_model.pth artifacts/etog_r50_official --task res
     python -m groundgrasp.hub export-onnx artifacts/etrg_r50 etrg_r50.onnx [--weights auto]
     python -m groundgrasp.hub export-aoti artifacts/etrg_r50 etrg_r50.pt2   (compiled ahead of time)
+    python -m groundgrasp.hub quantize-onnx etrg_r50.onnx etrg_r50.int8.onnx --calibration frames.jsonl
     python -m groundgrasp.hub info artifacts/etog_r50
     python -m groundgrasp.hub push artifacts/etog_r50 user/etog-r50
 """
@@ -44,6 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     ao.add_argument("model", help="an artifact folder, a hub id or a groundgrasp .ckpt")
     ao.add_argument("out", help="the .pt2 file to write")
     ao.add_argument("--weights", default="auto", help="the CLIP weights (default: those the model was trained on)")
+    qo = sub.add_parser("quantize-onnx", help="an exported fp32 .onnx -> an int8 one, calibrated on your frames")
+    qo.add_argument("model", help="a .onnx file written by export-onnx")
+    qo.add_argument("out", help="the int8 .onnx file to write")
+    qo.add_argument("--calibration", required=True,
+                    help='a JSON-lines file, one frame per line: {"image": ..., "text": ..., "depth": ...} '
+                         "(paths relative to the file); frames like those the model will see")
+    qo.add_argument("--frames", type=int, default=32, help="use at most this many of them (default 32)")
+    qo.add_argument("--scope", choices=["encoders", "all"], default="encoders",
+                    help="int8 for the image encoders' Conv/MatMul/Gemm (default; the CLIP image tower and the depth "
+                         "branch) or for every one of them")
     info = sub.add_parser("info", help="print an artifact's config")
     info.add_argument("artifact")
     push = sub.add_parser("push", help="upload an artifact folder to the Hugging Face hub")
@@ -77,6 +88,19 @@ def main(argv: list[str] | None = None) -> int:
 
             out = export_aoti(load_model(args.model, weights=None if args.weights == "null" else args.weights), args.out)
             print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB, compiled for this CPU, the frozen CLIP included)")
+        elif args.command == "quantize-onnx":
+            from ..onnx_export import (
+                QUANTIZED_SCOPES,
+                calibration_feeds,
+                load_onnx,
+                quantize_onnx,
+                read_calibration_list,
+            )
+
+            frames = read_calibration_list(args.calibration)[: args.frames]
+            feeds = calibration_feeds(load_onnx(args.model), frames, base=Path(args.calibration).expanduser().parent)
+            out = quantize_onnx(args.model, args.out, feeds, scopes=None if args.scope == "all" else QUANTIZED_SCOPES)
+            print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB, int8, calibrated on {len(feeds)} frames)")
         elif args.command == "info":
             print(json.dumps(read_artifact_info(args.artifact).raw, indent=2))
         elif args.command == "push":

@@ -1,0 +1,193 @@
+"""int8 ONNX (`python -m groundgrasp.hub quantize-onnx`) against fp32: agreement on a trained model
+and speed on RN50.
+
+Agreement: a trained ETRG-A / ETOG checkpoint (e.g. the `quickstart_rgs` one on the mini CLIP)
+exported to ONNX, quantised with activation ranges calibrated on `--calibration-frames` frames
+of the *validation* split, then scored on the test split(s) next to PyTorch fp32 and the fp32
+graph with the project's own metrics (mIoU, J@1, J@Any), and per sample the IoU of the int8
+mask against the fp32 mask (the issue's >= 0.95) and the largest probability difference.
+
+Speed: ETRG-A with depth and ETOG, RN50 at 416 px, random weights, batch 1, one sentence,
+`--threads` threads: p50 over `--calls` of PyTorch fp32, ONNX Runtime fp32 and int8.
+
+    python benchmarks/bench_onnx_int8.py --ckpt <run>/checkpoints/best-*.ckpt \
+        --overrides experiment=quickstart_rgs --out benchmarks/results/onnx_int8.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import cpu_flags, cpu_model  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def p50_ms(f, calls: int) -> float:
+    f()
+    times = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return 1000 * statistics.median(times)
+
+
+class _Exported(nn.Module):
+    """An exported model where GroundingTask expects its nn.Module (metrics only; no loss)."""
+
+    def __init__(self, exported, task: str):
+        super().__init__()
+        self.exported, self.task = exported, task
+
+    def forward(self, image, tokens, depth=None):
+        return self.exported(image, tokens, depth)
+
+    def loss(self, out, batch):
+        return torch.zeros(())
+
+
+def feeds_of(batch: dict, use_depth: bool) -> list[dict[str, np.ndarray]]:
+    """One ONNX feed per sample of a data batch (the graph takes one image and one sentence)."""
+    out = []
+    for i in range(batch["image"].shape[0]):
+        feed = {"image": batch["image"][i:i + 1].float().contiguous().numpy(), "tokens": batch["tokens"][i:i + 1].long().numpy()}
+        if use_depth:
+            feed["depth"] = batch["depth"][i:i + 1].float().contiguous().numpy()
+        out.append(feed)
+    return out
+
+
+def agreement(a) -> dict:
+    from hydra import compose, initialize_config_dir
+
+    from groundgrasp.hub.loading import model_from_lightning_checkpoint
+    from groundgrasp.onnx_export import export_onnx, load_onnx, quantize_onnx
+    from groundgrasp.training.module import GroundingTask
+    from groundgrasp.training.run import build_datamodule
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="eval", overrides=a.overrides.split())
+    model, ckpt = model_from_lightning_checkpoint(a.ckpt, "auto")
+    model = model.float().eval()
+    metrics_cfg = ckpt["hyper_parameters"].get("metrics") or {}
+    use_depth = bool(getattr(model, "use_depth", False))
+    dm = build_datamodule(cfg)
+    dm.setup("fit")
+    dm.setup("test")
+    row: dict = {"ckpt": str(a.ckpt), "overrides": a.overrides, "calibration_frames": a.calibration_frames,
+                 "calibration_split": dm.val_split}
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32_path = export_onnx(model, Path(tmp) / "model.onnx")
+        feeds: list[dict[str, np.ndarray]] = []
+        for batch in dm.val_dataloader():
+            feeds += feeds_of(batch, use_depth)
+            if len(feeds) >= a.calibration_frames:
+                break
+        t = time.perf_counter()
+        int8_path = quantize_onnx(fp32_path, Path(tmp) / "model.int8.onnx", feeds[: a.calibration_frames])
+        row["quantize_s"] = time.perf_counter() - t
+        row["onnx_mib"] = {"fp32": fp32_path.stat().st_size / 2**20, "int8": int8_path.stat().st_size / 2**20}
+        runs = {"torch_fp32": model, "onnx_fp32": _Exported(load_onnx(fp32_path, a.threads), model.task),
+                "onnx_int8": _Exported(load_onnx(int8_path, a.threads), model.task)}
+        modules = {}
+        for name, m in runs.items():  # the same metrics code as src/eval.py, around each model
+            modules[name] = GroundingTask(model=model.config, metrics=metrics_cfg)
+            modules[name].model = m
+        results: dict = {}
+        for split, loader in zip(dm.test_sets, dm.test_dataloader()):
+            metrics = {name: mod._make_metrics(mod.metrics_cfg) for name, mod in modules.items()}
+            ious, diffs = [], []
+            for batch in loader:
+                with torch.inference_mode():
+                    outs = {name: mod._eval_step(batch, metrics[name], "test") for name, mod in modules.items()}
+                ref, q = torch.sigmoid(outs["torch_fp32"].logits.float()), torch.sigmoid(outs["onnx_int8"].logits.float())
+                diffs.append(float((ref - q).abs().max()))
+                thr = metrics_cfg.get("threshold", 0.35)
+                for r, p in zip(ref > thr, q > thr):  # the int8 mask against the fp32 mask, in the model's frame
+                    union = (r | p).sum().item()
+                    ious.append(1.0 if union == 0 else (r & p).sum().item() / union)
+            results[split] = {name: {k: float(v) for k, v in mod._compute(metrics[name]).items()} for name, mod in modules.items()}
+            results[split]["int8_vs_fp32"] = {"mask_iou_mean": float(np.mean(ious)), "mask_iou_min": float(np.min(ious)),
+                                              "max_prob_diff": float(max(diffs)), "samples": len(ious)}
+            print(split, json.dumps(results[split]), flush=True)
+        row["splits"] = results
+    return row
+
+
+def speed(target: str, a) -> dict:
+    from groundgrasp import create_model
+    from groundgrasp.onnx_export import export_onnx, load_onnx, quantize_onnx
+
+    task = {"etog": "res", "etrg": "rgs"}[target]
+    extra = {"depth": True, "depth_weights": None} if task == "rgs" else {}
+    torch.manual_seed(0)
+    model = create_model(task, a.backbone, image_size=a.size, **extra).eval()
+    g = torch.Generator().manual_seed(0)
+    image, depth = torch.randn(1, 3, a.size, a.size, generator=g), torch.rand(1, 1, a.size, a.size, generator=g)
+    tokens = torch.zeros(1, model.backbone.context_length, dtype=torch.long)
+    tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
+    d = depth if task == "rgs" else None
+    row: dict = {"target": target, "backbone": a.backbone, "size": a.size}
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32_path = export_onnx(model, Path(tmp) / "model.onnx")
+        feeds = []
+        for _ in range(4):  # ranges do not change the arithmetic's cost
+            feed = {"image": torch.randn(1, 3, a.size, a.size, generator=g).numpy(), "tokens": tokens.numpy()}
+            if d is not None:
+                feed["depth"] = torch.rand(1, 1, a.size, a.size, generator=g).numpy()
+            feeds.append(feed)
+        t = time.perf_counter()
+        int8_path = quantize_onnx(fp32_path, Path(tmp) / "model.int8.onnx", feeds)
+        row["quantize_s"] = time.perf_counter() - t
+        fp32, int8 = load_onnx(fp32_path, a.threads), load_onnx(int8_path, a.threads)
+        with torch.inference_mode():
+            row["torch_fp32_ms"] = p50_ms(lambda: model(image, tokens, d), a.calls)
+            row["onnxruntime_fp32_ms"] = p50_ms(lambda: fp32(image, tokens, d), a.calls)
+            row["onnxruntime_int8_ms"] = p50_ms(lambda: int8(image, tokens, d), a.calls)
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", type=Path, help="a trained checkpoint for the agreement part (skipped without)")
+    ap.add_argument("--overrides", default="experiment=quickstart_rgs", help="the Hydra overrides its data needs")
+    ap.add_argument("--calibration-frames", type=int, default=32)
+    ap.add_argument("--speed-targets", default="etrg,etog", help="'' to skip the speed part")
+    ap.add_argument("--backbone", default="r50")
+    ap.add_argument("--size", type=int, default=416)
+    ap.add_argument("--calls", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(a.threads)
+    result: dict = {"threads": a.threads, "torch": torch.__version__, "python": platform.python_version(),
+                    "cpu_model": cpu_model(), "cpu_flags": cpu_flags()}
+    import onnxruntime
+
+    result["onnxruntime"] = onnxruntime.__version__
+    if a.ckpt:
+        result["agreement"] = agreement(a)
+    result["speed"] = [speed(t, a) for t in a.speed_targets.split(",") if t]
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
