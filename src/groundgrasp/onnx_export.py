@@ -115,13 +115,14 @@ def calibration_feeds(model, frames: list[dict[str, Any]], base: Path | None = N
     Relative paths are taken from `base`."""
     from .inference import Predictor
 
+    def resolve(v):
+        return base / v if base is not None and isinstance(v, str) and not Path(v).is_absolute() else v
+
     predictor = Predictor(model)
     feeds = []
     for i, frame in enumerate(frames):
         if not isinstance(frame, dict) or "image" not in frame or "text" not in frame:
             raise ValueError(f"calibration frame {i}: expected {{'image': ..., 'text': ..., 'depth': ...}}, got {frame!r}")
-        def resolve(v):
-            return base / v if base is not None and isinstance(v, str) and not Path(v).is_absolute() else v
         batch, *_ = predictor.prepare(resolve(frame["image"]), str(frame["text"]), resolve(frame.get("depth")))
         feed = {"image": batch["image"].float().numpy(), "tokens": batch["tokens"][:1].long().numpy()}
         if getattr(model, "use_depth", False):
