@@ -33,17 +33,25 @@ def p50(f, calls: int) -> float:
     return 1000 * statistics.median(out)
 
 
-def measure(target: str, a) -> dict:
+def example(target: str, backbone: str, size: int):
+    """(model, image, tokens, depth or None): `target` ("etog", "etrg": with depth) on random
+    weights, seeded, and one frame with one sentence."""
     from groundgrasp import create_model
-    from groundgrasp.onnx_export import export_onnx, load_onnx
 
     task = {"etog": "res", "etrg": "rgs"}[target]
     extra = {"depth": True, "depth_weights": None} if task == "rgs" else {}
-    model = create_model(task, a.backbone, image_size=a.size, **extra).eval()
-    image, depth = torch.randn(1, 3, a.size, a.size), torch.rand(1, 1, a.size, a.size)
+    torch.manual_seed(0)
+    model = create_model(task, backbone, image_size=size, **extra).eval()
+    image, depth = torch.randn(1, 3, size, size), torch.rand(1, 1, size, size)
     tokens = torch.zeros(1, model.backbone.context_length, dtype=torch.long)
     tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
-    d = depth if task == "rgs" else None
+    return model, image, tokens, depth if task == "rgs" else None
+
+
+def measure(target: str, a) -> dict:
+    from groundgrasp.onnx_export import export_onnx, load_onnx
+
+    model, image, tokens, d = example(target, a.backbone, a.size)
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         path = export_onnx(model, Path(tmp) / "model.onnx")

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import sys
 import tempfile
 import time
@@ -31,19 +30,10 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_onnx import example, p50  # noqa: E402
 from machine import cpu_flags, cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def p50_ms(f, calls: int) -> float:
-    f()
-    times = []
-    for _ in range(calls):
-        t = time.perf_counter()
-        f()
-        times.append(time.perf_counter() - t)
-    return 1000 * statistics.median(times)
 
 
 class _Exported(nn.Module):
@@ -129,18 +119,10 @@ def agreement(a) -> dict:
 
 
 def speed(target: str, a) -> dict:
-    from groundgrasp import create_model
     from groundgrasp.onnx_export import export_onnx, load_onnx, quantize_onnx
 
-    task = {"etog": "res", "etrg": "rgs"}[target]
-    extra = {"depth": True, "depth_weights": None} if task == "rgs" else {}
-    torch.manual_seed(0)
-    model = create_model(task, a.backbone, image_size=a.size, **extra).eval()
-    g = torch.Generator().manual_seed(0)
-    image, depth = torch.randn(1, 3, a.size, a.size, generator=g), torch.rand(1, 1, a.size, a.size, generator=g)
-    tokens = torch.zeros(1, model.backbone.context_length, dtype=torch.long)
-    tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
-    d = depth if task == "rgs" else None
+    model, image, tokens, d = example(target, a.backbone, a.size)
+    g = torch.Generator().manual_seed(1)
     row: dict = {"target": target, "backbone": a.backbone, "size": a.size}
     with tempfile.TemporaryDirectory() as tmp:
         fp32_path = export_onnx(model, Path(tmp) / "model.onnx")
@@ -155,9 +137,9 @@ def speed(target: str, a) -> dict:
         row["quantize_s"] = time.perf_counter() - t
         fp32, int8 = load_onnx(fp32_path, a.threads), load_onnx(int8_path, a.threads)
         with torch.inference_mode():
-            row["torch_fp32_ms"] = p50_ms(lambda: model(image, tokens, d), a.calls)
-            row["onnxruntime_fp32_ms"] = p50_ms(lambda: fp32(image, tokens, d), a.calls)
-            row["onnxruntime_int8_ms"] = p50_ms(lambda: int8(image, tokens, d), a.calls)
+            row["torch_fp32_ms"] = p50(lambda: model(image, tokens, d), a.calls)
+            row["onnxruntime_fp32_ms"] = p50(lambda: fp32(image, tokens, d), a.calls)
+            row["onnxruntime_int8_ms"] = p50(lambda: int8(image, tokens, d), a.calls)
     print(json.dumps(row), flush=True)
     return row
 
