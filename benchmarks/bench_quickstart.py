@@ -26,8 +26,10 @@ from machine import cpu_flags, cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# ETRG-B: the model's and the random-object baseline's success on the same scenes, the model's grounding
-_RGA = [("model/average", "success"), ("model/average", "grounding"), ("random object/average", "success")]
+# ETRG-B: the model's and the random-object baseline's success on the same scenes, the model's grounding,
+# and (runs with task.evaluation.given_mask=true) its success with the argmax kept on the target's mask
+_RGA = [("model/average", "success"), ("model/average", "grounding"), ("random object/average", "success"),
+        ("model, target mask given/average", "success")]
 
 # row name -> (experiment, extra overrides, what to report: (split, metric) pairs)
 ROWS: dict[str, tuple[str, list[str], list[tuple[str, str]]]] = {
@@ -84,7 +86,10 @@ def metric(run: dict, split: str, name: str) -> float:
 def summarise(row: str, runs: list[dict]) -> dict:
     out = {}
     for split, name in ROWS[row.split("@")[0]][2]:
-        vals = [100 * metric(r, split, name) for r in runs]
+        try:
+            vals = [100 * metric(r, split, name) for r in runs]
+        except KeyError:  # not measured by every run of the row (e.g. the ground-truth-mask policy)
+            continue
         out[f"{split}/{name}"] = {"mean": round(statistics.mean(vals), 2),
                                   "std": round(statistics.stdev(vals), 2) if len(vals) > 1 else 0.0,
                                   "values": [round(v, 2) for v in vals]}

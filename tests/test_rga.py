@@ -70,6 +70,7 @@ def test_rga_trains_online_replays_evaluates_and_exports(tmp_path):
     for per in results.values():
         assert set(per) == {"absolute-4", "absolute-7", "relative-7", "average"}
         assert all(0.0 <= per[s]["success"] <= per[s]["lifted_any"] <= 1.0 for s in per)
+        assert all(per[s]["grounding"] <= per[s]["category"] <= 1.0 for s in per)  # on the target is on its category
     assert len(list((out / "pictures").glob("*.png"))) == 3
     model = from_pretrained(out / "artifact")
     assert model.task == "rga" and not model.use_depth
@@ -78,12 +79,15 @@ def test_rga_trains_online_replays_evaluates_and_exports(tmp_path):
     # the same artifact through the evaluation command
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     r = subprocess.run([sys.executable, "src/eval.py", "task=rga", f"ckpt_path={out / 'artifact'}", "task.evaluation.cases=1",
-                        "task.evaluation.baselines=false", "task.evaluation.pictures=0", f"paths.log_dir={tmp_path / 'eval'}"],
+                        "task.evaluation.baselines=false", "task.evaluation.pictures=0", "task.evaluation.given_mask=true",
+                        f"paths.log_dir={tmp_path / 'eval'}"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| model |" in r.stdout
     done = list((tmp_path / "eval").glob("**/test_metrics.json"))
-    assert len(done) == 1 and set(json.loads(done[0].read_text())["scenarios"]) == {"model"}
+    scen = json.loads(done[0].read_text())["scenarios"] if len(done) == 1 else {}
+    assert set(scen) == {"model", "model, target mask given"}
+    assert scen["model, target mask given"]["average"]["grounding"] == 1.0  # every grasp on the referred object
 
 
 def test_rga_without_episodes_is_refused(tmp_path):
@@ -113,5 +117,28 @@ def test_affordance_choice_grasps_on_objects_only():
         assert obs.height[choice["row"], choice["col"]] > 0.0
         assert choice["probs"].shape == (6, 128, 128) and 0 <= choice["rotation"] < 6
         assert torch.isfinite(torch.tensor(choice["score"]))
+    finally:
+        env.close()
+
+
+def test_affordance_choice_given_a_mask_grasps_on_that_object():
+    """The ground-truth-mask diagnostic: restricted to an object's mask, the argmax lands on that
+    object, for every object of the scene (an untrained model's maps favour none of them)."""
+    from groundgrasp import create_model
+    from groundgrasp.sim.grasping import GraspEnv
+    from groundgrasp.training.affordance import affordance_choice
+
+    torch.manual_seed(0)
+    model = create_model("rga", "tiny", image_size=128, dim=64, decoder_ffn_dim=64, depth=False).eval()
+    env = GraspEnv()
+    try:
+        obs = env.reset(seed=5)
+        objects = [i for i in range(len(obs.objects)) if (obs.seg == i).any()]
+        assert len(objects) >= 4
+        landed = []
+        for i in objects:
+            choice = affordance_choice(model, obs, "pick up the red cube", within=obs.seg == i)
+            landed.append(int(obs.seg[choice["row"], choice["col"]]))
+        assert landed == objects
     finally:
         env.close()

@@ -54,6 +54,7 @@ task:
     cases: 1600              # seeded cases per scenario (the paper: 1,600)
     seed: 1000
     baselines: true          # also the oracle (ground-truth mask) and random-object policies
+    given_mask: false        # true: also the model restricted to the referred object's mask (affordance alone)
     pictures: 9
   monitor: val/loss
   monitor_mode: min

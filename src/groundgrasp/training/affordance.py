@@ -40,18 +40,23 @@ VALID_HEIGHT = 0.004  # m: grasp only where something stands above the table
 
 # -- acting -------------------------------------------------------------------------------------
 @torch.inference_mode()
-def affordance_choice(model, obs, text: str) -> dict[str, Any]:
+def affordance_choice(model, obs, text: str, within: np.ndarray | None = None) -> dict[str, Any]:
     """The model's grasp for one observation and sentence: argmax over (rotation, pixel) of its
-    affordance maps, restricted to pixels above the table; pixel in the observation's frame."""
+    affordance maps, restricted to pixels above the table (and to `within`, a boolean mask in
+    the observation's frame, when given: the ground-truth-mask diagnostic); pixel in the
+    observation's frame."""
     size = model.backbone.image_size
     image, depth = heightmap_inputs(obs.rgb, obs.height, size)
     tokens = tokenize(text, model.backbone.context_length)[None]
     depth_t = torch.from_numpy(depth)[None] if getattr(model, "use_depth", False) else None
     out = model(torch.from_numpy(image)[None], tokens, depth_t)
     # on an object and not at its rim: the jaws need something between them
-    valid = cv2.erode((obs.height > VALID_HEIGHT).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    standing = obs.height > VALID_HEIGHT
+    if within is not None:
+        standing = standing & within
+    valid = cv2.erode(standing.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     if not valid.any():
-        valid = obs.height > VALID_HEIGHT
+        valid = standing if standing.any() else obs.height > VALID_HEIGHT
     if valid.shape[0] != size:
         valid = cv2.resize(valid.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) > 0
     if not valid.any():
@@ -60,9 +65,9 @@ def affordance_choice(model, obs, text: str) -> dict[str, Any]:
     scale, n = obs.rgb.shape[0] / size, obs.rgb.shape[0]
     r, c = int(choice.row[0]), int(choice.col[0])
     row, col = min(int((r + 0.5) * scale), n - 1), min(int((c + 0.5) * scale), n - 1)
-    if scale != 1 and not obs.height[row, col] > VALID_HEIGHT:  # the cell's centre fell off the object's edge
+    if scale != 1 and not standing[row, col]:  # the cell's centre fell off the object's edge
         r0, c0 = int(r * scale), int(c * scale)
-        block = obs.height[r0:int((r + 1) * scale) + 1, c0:int((c + 1) * scale) + 1] > VALID_HEIGHT
+        block = standing[r0:int((r + 1) * scale) + 1, c0:int((c + 1) * scale) + 1]
         if block.any():
             dr, dc = np.argwhere(block)[0]
             row, col = r0 + int(dr), c0 + int(dc)
@@ -97,11 +102,17 @@ def _exploration(oracle_prob: float):
 
 
 # -- evaluating ---------------------------------------------------------------------------------
+GIVEN_MASK = "model, target mask given"
+
+
 def evaluate_scenarios(model, scenarios: list[str], cases: int, seed: int = 1000, baselines: bool = True,
                        pictures_dir: Path | None = None, pictures: int = 0, env_kwargs: dict | None = None,
-                       progress: bool = False) -> dict[str, dict[str, dict[str, float]]]:
-    """{policy: {scenario | "average": {success, grounding, lifted_any, cases}}} on the same
-    seeded scenes for every policy."""
+                       progress: bool = False, given_mask: bool = False) -> dict[str, dict[str, dict[str, float]]]:
+    """{policy: {scenario | "average": {success, grounding, category, lifted_any, cases}}} on the
+    same seeded scenes for every policy (category: the grasp point lies on an object of the
+    referred one's category; in the test scenarios one of its three identical instances, so
+    grounding below category is the position words not read). `given_mask` adds the model with its argmax restricted to
+    the referred object's ground-truth mask: where it grasps, with the grounding taken away."""
     from ..sim.collect import OraclePolicy, RandomTargetPolicy
     from ..sim.grasping import GraspEnv, rotation_angle
     from ..sim.instructions import Instruction
@@ -110,11 +121,13 @@ def evaluate_scenarios(model, scenarios: list[str], cases: int, seed: int = 1000
     policies: dict[str, Any] = {}
     if model is not None:
         policies["model"] = None  # acts through affordance_choice (keeps its maps for pictures)
+        if given_mask:
+            policies[GIVEN_MASK] = None
     if baselines:
         policies["oracle"] = OraclePolicy()
         policies["random object"] = RandomTargetPolicy(oracle_prob=1.0)
     env = GraspEnv(**(env_kwargs or {}))
-    tallies = {p: {s: np.zeros(3) for s in scenarios} for p in policies}
+    tallies = {p: {s: np.zeros(4) for s in scenarios} for p in policies}
     saved = 0
     t0 = time.time()
     try:
@@ -123,13 +136,16 @@ def evaluate_scenarios(model, scenarios: list[str], cases: int, seed: int = 1000
                 for name, policy in policies.items():
                     obs = env.reset(scenario=scenario, seed=[seed, case])
                     task = obs.task
-                    if name == "model":
-                        choice = affordance_choice(model, obs, task.text)
+                    if name in ("model", GIVEN_MASK):
+                        choice = affordance_choice(model, obs, task.text,
+                                                   within=obs.seg == task.target if name == GIVEN_MASK else None)
                         row, col, rot = choice["row"], choice["col"], choice["rotation"]
                     else:
                         row, col, rot = policy(obs, Instruction(task.text, task.kind, task.target), env)
                     result = env.step(env.pixel_grasp(row, col, rotation_angle(rot)))
-                    hit = [result.success and result.lifted == task.target, obs.seg[row, col] == task.target, result.success]
+                    on = int(obs.seg[row, col])
+                    hit = [result.success and result.lifted == task.target, on == task.target, result.success,
+                           on >= 0 and obs.objects[on].name == obs.objects[task.target].name]
                     tallies[name][scenario] += np.array(hit, dtype=float)
                     if name == "model" and pictures_dir is not None and saved < pictures and case < max(1, pictures // len(scenarios)):
                         outcome = f"lifted {result.lifted_name}" if result.success else result.reason
@@ -145,10 +161,10 @@ def evaluate_scenarios(model, scenarios: list[str], cases: int, seed: int = 1000
         env.close()
     results: dict[str, dict[str, dict[str, float]]] = {}
     for name, per in tallies.items():
-        results[name] = {s: {"success": v[0] / cases, "grounding": v[1] / cases, "lifted_any": v[2] / cases, "cases": cases}
-                         for s, v in per.items()}
+        results[name] = {s: {"success": v[0] / cases, "grounding": v[1] / cases, "lifted_any": v[2] / cases,
+                             "category": v[3] / cases, "cases": cases} for s, v in per.items()}
         results[name]["average"] = {k: float(np.mean([results[name][s][k] for s in scenarios]))
-                                    for k in ("success", "grounding", "lifted_any")}
+                                    for k in ("success", "grounding", "category", "lifted_any")}
         results[name]["average"]["cases"] = cases * len(scenarios)
     return results
 
@@ -167,9 +183,13 @@ def run_evaluation(model, cfg: DictConfig, out: Path) -> dict[str, Any]:
     results = evaluate_scenarios(
         model, list(ev.scenarios), int(ev.cases), seed=int(ev.seed), baselines=bool(ev.baselines),
         pictures_dir=out / "pictures", pictures=int(ev.pictures), progress=True,
+        given_mask=bool(ev.get("given_mask", False)),
     )
     table = format_scenario_table(results)
     print(table, flush=True)
+    print("on average, grasps on an object of the referred category / lifting anything: "
+          + "; ".join(f"{p} {100 * r['average']['category']:.1f} / {100 * r['average']['lifted_any']:.1f}%" for p, r in results.items()),
+          flush=True)
     (out / "test_metrics.json").write_text(json.dumps({"scenarios": results, "cases": int(ev.cases), "seed": int(ev.seed)}, indent=2))
     return results
 
