@@ -111,8 +111,9 @@ def evaluate_scenarios(model, scenarios: list[str], cases: int, seed: int = 1000
     """{policy: {scenario | "average": {success, grounding, category, lifted_any, cases}}} on the
     same seeded scenes for every policy (category: the grasp point lies on an object of the
     referred one's category; in the test scenarios one of its three identical instances, so
-    grounding below category is the position words not read). `given_mask` adds the model with its argmax restricted to
-    the referred object's ground-truth mask: where it grasps, with the grounding taken away."""
+    grounding below category is the position words not read). `given_mask` adds the model with
+    its argmax restricted to the referred object's ground-truth mask: where it grasps, with the
+    grounding taken away."""
     from ..sim.collect import OraclePolicy, RandomTargetPolicy
     from ..sim.grasping import GraspEnv, rotation_angle
     from ..sim.instructions import Instruction
