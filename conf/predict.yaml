@@ -10,9 +10,9 @@ text: ???            # a sentence or a list of sentences
 depth: null          # a depth image (uint16 millimetres or float metres), same size as the image (ETRG models)
 weights: auto        # CLIP weights: auto (those the model was trained on), openai, a file, or null (random)
 out: predictions     # folder for <image stem>.png (overlay) and <image stem>.json
-precision: fp32      # fp32 or bf16
+precision: fp32      # fp32 or bf16 (PyTorch autocast; on backend=openvino, OpenVINO's bf16 kernels)
 channels_last: false
-backend: torch       # torch, onnxruntime or aoti (a .onnx / .pt2 ckpt runs on its own backend)
+backend: torch       # torch, onnxruntime, openvino or aoti (a .onnx ckpt runs on onnxruntime unless openvino; a .pt2 on aoti)
 threshold: 0.35      # mask probability threshold
 top_k: 5             # grasps per sentence (ETRG-A)
 device: cpu

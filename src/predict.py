@@ -26,7 +26,12 @@ def main(cfg: DictConfig) -> None:
     rgb = load_image(cfg.image)  # fail on a bad image or depth before the model is built
     if cfg.depth is not None:
         load_depth(cfg.depth, rgb.shape[:2])
-    model = load_model(cfg.ckpt, weights=cfg.weights, device=cfg.device)  # a .onnx file loads on ONNX Runtime
+    if cfg.backend == "openvino" and str(cfg.ckpt).endswith(".onnx"):
+        from groundgrasp.onnx_export import load_openvino
+
+        model = load_openvino(cfg.ckpt, threads=cfg.threads, precision=cfg.precision)
+    else:
+        model = load_model(cfg.ckpt, weights=cfg.weights, device=cfg.device)  # a .onnx file loads on ONNX Runtime
     predictor = Predictor(model, threshold=cfg.threshold, top_k=cfg.top_k, precision=cfg.precision,
                           channels_last=cfg.channels_last, backend=cfg.backend)
     preds = predictor(rgb, text, cfg.depth)

@@ -185,3 +185,71 @@ def test_quantize_onnx_writes_an_int8_graph_calibrated_on_the_users_frames(expor
                           "--calibration", str(tmp / "broken.jsonl")], env=ENV, capture_output=True, text=True, timeout=300)
     assert run.returncode == 2 and "broken.jsonl, line 2: not JSON" in run.stderr
     assert not (tmp / "x.onnx").exists() and not list(tmp.glob(".x.onnx*"))
+
+
+def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_use(exported, monkeypatch):
+    """backend="openvino": the exported file compiled by OpenVINO predicts as PyTorch fp32 does
+    (within 1e-3), bf16 within the bf16 tolerance where the CPU has bf16 kernels, the int8 graph
+    near fp32; inputs of another size and a missing OpenVINO are clear errors."""
+    pytest.importorskip("openvino")
+    from groundgrasp.onnx_export import (
+        OnnxExportError,
+        load_exported,
+        load_onnx,
+        load_openvino,
+        openvino_has_bf16,
+        quantize_onnx,
+    )
+
+    model, path, tmp = exported
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 255, (96, 150, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 1.0, (96, 150)).astype(np.float32)
+    sentences = ["the red mug", "the apple"]
+    want = Predictor(model)(rgb, sentences, depth=depth)
+    for predictor in (Predictor(load_openvino(path, threads=1)), Predictor(load_onnx(path), backend="openvino"),
+                      Predictor(model, backend="openvino")):  # a file, an ONNX Runtime model, a PyTorch model exported on the spot
+        assert predictor.backend == "openvino"
+        got = predictor(rgb, sentences, depth=depth)
+        for a, b in zip(want, got):  # two sentences: each call's outputs are copied out of OpenVINO's buffers
+            assert np.abs(a.probability - b.probability).max() < 1e-3
+            assert [round(g.x) for g in a.grasps] == [round(g.x) for g in b.grasps]
+    if openvino_has_bf16():
+        got = Predictor(load_openvino(path, precision="bf16"), precision="bf16")(rgb, sentences, depth=depth)
+        assert max(np.abs(a.probability - b.probability).max() for a, b in zip(want, got)) < 0.03
+    else:
+        with pytest.raises(ValueError, match="bfloat16 kernels"):
+            load_openvino(path, precision="bf16")
+    with pytest.raises(ValueError, match="compiled for precision='fp32'"):
+        Predictor(load_openvino(path), precision="bf16")
+    with pytest.raises(ValueError, match="already an exported onnxruntime model"):
+        Predictor(load_onnx(path), backend="aoti")
+    with pytest.raises(OnnxExportError, match="cannot run on backend='aoti'"):
+        load_exported(path, backend="aoti")
+    ov_model = load_openvino(path)
+    tokens = torch.zeros(1, 20, dtype=torch.long)
+    with pytest.raises(ValueError, match="takes 128x128 image input, got"):
+        ov_model(torch.zeros(1, 3, 96, 96), tokens, torch.zeros(1, 1, 96, 96))
+    with pytest.raises(ValueError, match="takes 20 tokens"):
+        ov_model(torch.zeros(1, 3, 128, 128), tokens[:, :10], torch.zeros(1, 1, 128, 128))
+    # the int8 (QDQ) graph runs on OpenVINO's int8 kernels and stays near fp32
+    g = torch.Generator().manual_seed(5)
+    tokens[0, :4] = torch.tensor([49406, 320, 1125, 49407])  # a sentence: all-padding tokens give empty ranges
+    feeds = [{"image": torch.randn(1, 3, 128, 128, generator=g).numpy(), "tokens": tokens.numpy(),
+              "depth": torch.rand(1, 1, 128, 128, generator=g).numpy()} for _ in range(2)]
+    int8 = quantize_onnx(path, tmp / "etrg.ov.int8.onnx", feeds)
+    a, b = want[0], Predictor(load_openvino(int8))(rgb, sentences[0], depth=depth)
+    assert np.corrcoef(a.probability.ravel(), b.probability.ravel())[0, 1] > 0.9
+    # the command line
+    image, dpath = tmp / "ov_scene.png", tmp / "ov_depth.png"
+    cv2.imwrite(str(image), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(dpath), (depth * 1000).astype(np.uint16))
+    run = subprocess.run([sys.executable, str(ROOT / "src" / "predict.py"), f"ckpt={path}", f"image={image}", f"depth={dpath}",
+                          "text=the red mug", "backend=openvino", f"out={tmp / 'ov_pred'}"], env=ENV, capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    record = json.loads((tmp / "ov_pred" / "ov_scene.json").read_text())
+    assert record["predictions"][0]["mask_area"] == Predictor(model)(rgb, "the red mug", depth=str(dpath)).area
+    monkeypatch.setitem(sys.modules, "openvino", None)  # as if not installed
+    with pytest.raises(ImportError, match=r"pip install 'groundgrasp\[openvino\]'"):
+        load_openvino(path)

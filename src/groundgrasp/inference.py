@@ -142,15 +142,20 @@ class Predictor:
         """`frame_cache`: how many frames keep their sentence-independent features (the image
         path up to the first fusion, the depth branch), keyed by the pixels' hash: a further
         question about a frame already seen skips that work. 0 turns it off.
-        `backend`: "torch", "onnxruntime" or "aoti" (an exported model from
-        `onnx_export.load_exported`, or a PyTorch model, exported on the spot to a temporary file)."""
-        from .onnx_export import _ExportedModel
+        `backend`: "torch", "onnxruntime", "openvino" or "aoti" (an exported model from
+        `onnx_export.load_exported`, or a PyTorch model, exported on the spot to a temporary file).
+        On "openvino", `precision` is OpenVINO's (bf16 where the CPU has AMX / AVX-512 BF16)."""
+        from .onnx_export import OnnxModel, OpenVinoModel, _ExportedModel
 
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision={precision!r}: choose fp32 or bf16")
-        if backend not in ("torch", "onnxruntime", "aoti"):
-            raise ValueError(f"backend={backend!r}: choose torch, onnxruntime or aoti")
-        if backend != "torch" and not isinstance(model, _ExportedModel):
+        if backend not in ("torch", "onnxruntime", "openvino", "aoti"):
+            raise ValueError(f"backend={backend!r}: choose torch, onnxruntime, openvino or aoti")
+        if backend == "openvino" and isinstance(model, OnnxModel):
+            from .onnx_export import load_openvino
+
+            model = load_openvino(model.path, precision=precision)  # the same file, compiled by OpenVINO
+        elif backend != "torch" and not isinstance(model, _ExportedModel):
             import tempfile
 
             from .onnx_export import export_aoti, export_onnx, load_exported
@@ -158,13 +163,18 @@ class Predictor:
             # held by the predictor: the (large: the CLIP is inside) file goes when the predictor does
             self._export_dir = tempfile.TemporaryDirectory(prefix="groundgrasp-export-")
             folder = Path(self._export_dir.name)
-            model = load_exported(export_onnx(model, folder / "model.onnx") if backend == "onnxruntime"
-                                  else export_aoti(model, folder / "model.pt2"))
+            path = export_aoti(model, folder / "model.pt2") if backend == "aoti" else export_onnx(model, folder / "model.onnx")
+            model = load_exported(path, backend=backend, precision=precision)
         self.backend = model.backend if isinstance(model, _ExportedModel) else "torch"
+        if backend != "torch" and self.backend != backend:
+            raise ValueError(f"backend={backend!r}, but the model given is already an exported {self.backend} model")
         if self.backend != "torch":
-            if precision != "fp32" or channels_last or compile:
+            if channels_last or compile or (precision != "fp32" and self.backend != "openvino"):
                 raise ValueError(f"the {self.backend} backend runs the exported fp32 graph: precision, channels_last and "
-                                 "compile are PyTorch options")
+                                 "compile are PyTorch options" + (" (precision also OpenVINO's)" if self.backend == "onnxruntime" else ""))
+            if isinstance(model, OpenVinoModel) and model.precision != precision:
+                raise ValueError(f"this OpenVINO model was compiled for precision={model.precision!r}, not {precision!r}: "
+                                 f"load it with load_openvino(..., precision={precision!r})")
             frame_cache = 0  # the exported graph is one piece
         self.frame_cache = int(frame_cache)
         self._frames: collections.OrderedDict[bytes, tuple] = collections.OrderedDict()

@@ -1,10 +1,11 @@
-"""Exported models: ONNX (run by ONNX Runtime) and AOTInductor packages (compiled ahead of time
-by PyTorch, so that a restarted process pays no compile), as `Predictor` backends.
+"""Exported models: ONNX (run by ONNX Runtime or by OpenVINO) and AOTInductor packages (compiled
+ahead of time by PyTorch, so that a restarted process pays no compile), as `Predictor` backends.
 
     python -m groundgrasp.hub export-onnx <artifact or .ckpt> model.onnx
     python -m groundgrasp.hub export-aoti <artifact or .ckpt> model.pt2
     python -m groundgrasp.hub quantize-onnx model.onnx model.int8.onnx --calibration frames.jsonl
     Predictor(load_exported("model.onnx"))      # or Predictor(model, backend="onnxruntime")
+    Predictor(load_openvino("model.int8.onnx", precision="bf16"))   # OpenVINO: AMX / VNNI kernels
     python src/predict.py ckpt=model.pt2 image=... text=...
 
 The graph is exported with `torch.onnx.export(dynamo=True)` for one image and one sentence at the
@@ -255,6 +256,13 @@ class _ExportedModel:
         from .models.etrg import GraspSynthesisOutput
         from .models.etrgb import AffordanceOutput
 
+        size, ctx = self.backbone.image_size, self.backbone.context_length
+        for name, t in (("image", image), ("depth", depth)):
+            if t is not None and tuple(t.shape[-2:]) != (size, size):
+                raise ValueError(f"this exported model takes {size}x{size} {name} input, got {tuple(t.shape[-2:])}: "
+                                 "Predictor letterboxes frames to that size; call it rather than the graph")
+        if tokens.shape[-1] != ctx:
+            raise ValueError(f"this exported model takes {ctx} tokens per sentence, got {tokens.shape[-1]}")
         rows: list[list[np.ndarray]] = []
         for i in range(tokens.shape[0]):
             feed: dict[str, Any] = {"image": image[min(i, image.shape[0] - 1):][:1].float().contiguous().numpy(),
@@ -273,28 +281,34 @@ class _ExportedModel:
         return SegmentationOutput(outs[0], empty)
 
 
+def _onnx_metadata(path: Path) -> dict[str, Any]:
+    """The groundgrasp record of an exported ONNX file, or a clear error for a missing, unreadable or foreign one."""
+    import onnx
+
+    if not path.is_file():
+        raise OnnxExportError(f"ONNX model {path} does not exist (make one with "
+                              "`python -m groundgrasp.hub export-onnx <artifact> <out>.onnx`)")
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception as e:  # noqa: BLE001  (onnx raises several kinds on a bad file)
+        raise OnnxExportError(f"{path} is not a readable ONNX file: {e}") from e
+    props = {p.key: p.value for p in proto.metadata_props}
+    if METADATA_KEY not in props:
+        raise OnnxExportError(f"{path} was not exported by groundgrasp (no {METADATA_KEY!r} metadata): "
+                              "its preprocessing and outputs are unknown")
+    return json.loads(props[METADATA_KEY])
+
+
 class OnnxModel(_ExportedModel):
     """An exported model on ONNX Runtime."""
 
     backend = "onnxruntime"
 
     def __init__(self, path: str | Path, threads: int | None = None):
-        import onnx
         import onnxruntime as ort
 
         self.path = Path(path).expanduser()
-        if not self.path.is_file():
-            raise OnnxExportError(f"ONNX model {self.path} does not exist (make one with "
-                                  "`python -m groundgrasp.hub export-onnx <artifact> <out>.onnx`)")
-        try:
-            proto = onnx.load(str(self.path), load_external_data=False)
-        except Exception as e:  # noqa: BLE001  (onnx raises several kinds on a bad file)
-            raise OnnxExportError(f"{self.path} is not a readable ONNX file: {e}") from e
-        props = {p.key: p.value for p in proto.metadata_props}
-        if METADATA_KEY not in props:
-            raise OnnxExportError(f"{self.path} was not exported by groundgrasp (no {METADATA_KEY!r} metadata): "
-                                  "its preprocessing and outputs are unknown")
-        self._read_meta(json.loads(props[METADATA_KEY]))
+        self._read_meta(_onnx_metadata(self.path))
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = int(threads)
@@ -302,6 +316,49 @@ class OnnxModel(_ExportedModel):
 
     def _run_one(self, feed):
         return self.session.run(None, feed)
+
+
+def openvino_has_bf16() -> bool:
+    """Whether OpenVINO's CPU plugin has native bfloat16 kernels here (AMX or AVX-512 BF16)."""
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+class OpenVinoModel(_ExportedModel):
+    """An exported ONNX file (fp32, or int8 from `quantize_onnx`) compiled by OpenVINO for this CPU.
+
+    OpenVINO runs the QDQ int8 graph on its int8 kernels (AMX / VNNI where the CPU has them) and,
+    with `precision="bf16"`, the float parts in bfloat16 (AMX / AVX-512 BF16). `precision="fp32"`
+    keeps floats in fp32 (outputs within 1e-3 of PyTorch fp32, tested). On a CPU without bf16
+    kernels, "bf16" is refused rather than emulated: OpenVINO would run it slower than fp32.
+    """
+
+    backend = "openvino"
+
+    def __init__(self, path: str | Path, threads: int | None = None, precision: str = "fp32"):
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision={precision!r}: choose fp32 or bf16")
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise ImportError("the openvino backend needs OpenVINO: pip install 'groundgrasp[openvino]'") from e
+        self.path = Path(path).expanduser()
+        self._read_meta(_onnx_metadata(self.path))
+        if precision == "bf16" and not openvino_has_bf16():
+            raise ValueError("precision='bf16' on the openvino backend needs a CPU with bfloat16 kernels (AMX or AVX-512 BF16), "
+                             "which OpenVINO does not report here: use precision='fp32'")
+        self.precision = precision
+        config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32", "PERFORMANCE_HINT": "LATENCY"}
+        if threads:
+            config["INFERENCE_NUM_THREADS"] = int(threads)
+        self.compiled = ov.Core().compile_model(str(self.path), "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self._outputs = [self.compiled.output(name) for name in self.meta["outputs"]]
+
+    def _run_one(self, feed):
+        out = self.request.infer(feed)
+        return [np.array(out[o], copy=True) for o in self._outputs]  # the request reuses its buffers on the next call
 
 
 AOTI_META = "groundgrasp.json"  # the model's config, added to the package's zip
@@ -352,15 +409,26 @@ class AotiModel(_ExportedModel):
         return [o.numpy() for o in outs]
 
 
-def load_exported(path: str | Path, threads: int | None = None) -> _ExportedModel:
-    """An exported model by its suffix: `.onnx` (ONNX Runtime) or `.pt2` (AOTInductor)."""
+def load_exported(path: str | Path, threads: int | None = None, backend: str | None = None,
+                  precision: str = "fp32") -> _ExportedModel:
+    """An exported model by its suffix: `.onnx` (ONNX Runtime, or OpenVINO with
+    `backend="openvino"`, where `precision` applies) or `.pt2` (AOTInductor)."""
     path = Path(path).expanduser()
-    if path.suffix == ".pt2":
+    if path.suffix == ".pt2" and backend in (None, "aoti"):
         return AotiModel(path)
-    if path.suffix == ".onnx":
+    if path.suffix == ".onnx" and backend in (None, "onnxruntime"):
         return OnnxModel(path, threads)
+    if path.suffix == ".onnx" and backend == "openvino":
+        return OpenVinoModel(path, threads, precision)
+    if path.suffix in (".onnx", ".pt2"):
+        raise OnnxExportError(f"{path}: a {path.suffix} file cannot run on backend={backend!r} "
+                              "(.onnx: onnxruntime or openvino; .pt2: aoti)")
     raise OnnxExportError(f"{path}: an exported model is a .onnx or a .pt2 file")
 
 
 def load_onnx(path: str | Path, threads: int | None = None) -> OnnxModel:
     return OnnxModel(path, threads)
+
+
+def load_openvino(path: str | Path, threads: int | None = None, precision: str = "fp32") -> OpenVinoModel:
+    return OpenVinoModel(path, threads, precision)
