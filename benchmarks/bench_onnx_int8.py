@@ -8,7 +8,9 @@ graph with the project's own metrics (mIoU, J@1, J@Any), and per sample the IoU 
 mask against the fp32 mask (the issue's >= 0.95) and the largest probability difference.
 
 Speed: ETRG-A with depth and ETOG, RN50 at 416 px, random weights, batch 1, one sentence,
-`--threads` threads: p50 over `--calls` of PyTorch fp32, ONNX Runtime fp32 and int8.
+`--threads` threads: p50 over `--calls` of PyTorch fp32, ONNX Runtime fp32 and int8, and (where
+OpenVINO is installed) OpenVINO fp32 and int8, plus bf16 and int8 + bf16 where the CPU has bf16
+kernels. The agreement part scores the same OpenVINO rows.
 
     python benchmarks/bench_onnx_int8.py --ckpt <run>/checkpoints/best-*.ckpt \
         --overrides experiment=quickstart_rgs --out benchmarks/results/onnx_int8.json
@@ -65,7 +67,7 @@ def agreement(a) -> dict:
     from hydra import compose, initialize_config_dir
 
     from groundgrasp.hub.loading import model_from_lightning_checkpoint
-    from groundgrasp.onnx_export import export_onnx, load_onnx, quantize_onnx
+    from groundgrasp.onnx_export import export_onnx, load_onnx, load_openvino, quantize_onnx
     from groundgrasp.training.module import GroundingTask
     from groundgrasp.training.run import build_datamodule
 
@@ -93,6 +95,8 @@ def agreement(a) -> dict:
         row["onnx_mib"] = {"fp32": fp32_path.stat().st_size / 2**20, "int8": int8_path.stat().st_size / 2**20}
         runs = {"torch_fp32": model, "onnx_fp32": _Exported(load_onnx(fp32_path, a.threads), model.task),
                 "onnx_int8": _Exported(load_onnx(int8_path, a.threads), model.task)}
+        for name, path, precision in openvino_runs(fp32_path, int8_path):
+            runs[name] = _Exported(load_openvino(path, a.threads, precision), model.task)
         modules = {}
         for name, m in runs.items():  # the same metrics code as src/eval.py, around each model
             modules[name] = GroundingTask(model=model.config, metrics=metrics_cfg)
@@ -100,26 +104,46 @@ def agreement(a) -> dict:
         results: dict = {}
         for split, loader in zip(dm.test_sets, dm.test_dataloader()):
             metrics = {name: mod._make_metrics(mod.metrics_cfg) for name, mod in modules.items()}
-            ious, diffs = [], []
+            others = [name for name in modules if name != "torch_fp32"]
+            ious: dict[str, list[float]] = {name: [] for name in others}
+            diffs: dict[str, list[float]] = {name: [] for name in others}
+            thr = metrics_cfg.get("threshold", 0.35)
             for batch in loader:
                 with torch.inference_mode():
                     outs = {name: mod._eval_step(batch, metrics[name], "test") for name, mod in modules.items()}
-                ref, q = torch.sigmoid(outs["torch_fp32"].logits.float()), torch.sigmoid(outs["onnx_int8"].logits.float())
-                diffs.append(float((ref - q).abs().max()))
-                thr = metrics_cfg.get("threshold", 0.35)
-                for r, p in zip(ref > thr, q > thr):  # the int8 mask against the fp32 mask, in the model's frame
-                    union = (r | p).sum().item()
-                    ious.append(1.0 if union == 0 else (r & p).sum().item() / union)
+                ref = torch.sigmoid(outs["torch_fp32"].logits.float())
+                for name in others:
+                    q = torch.sigmoid(outs[name].logits.float())
+                    diffs[name].append(float((ref - q).abs().max()))
+                    for r, p in zip(ref > thr, q > thr):  # each runtime's mask against PyTorch fp32's, in the model's frame
+                        union = (r | p).sum().item()
+                        ious[name].append(1.0 if union == 0 else (r & p).sum().item() / union)
             results[split] = {name: {k: float(v) for k, v in mod._compute(metrics[name]).items()} for name, mod in modules.items()}
-            results[split]["int8_vs_fp32"] = {"mask_iou_mean": float(np.mean(ious)), "mask_iou_min": float(np.min(ious)),
-                                              "max_prob_diff": float(max(diffs)), "samples": len(ious)}
+            results[split]["vs_torch_fp32"] = {
+                name: {"mask_iou_mean": float(np.mean(ious[name])), "mask_iou_min": float(np.min(ious[name])),
+                       "max_prob_diff": float(max(diffs[name])), "samples": len(ious[name])} for name in others}
+            results[split]["int8_vs_fp32"] = results[split]["vs_torch_fp32"]["onnx_int8"]  # the key older results use
             print(split, json.dumps(results[split]), flush=True)
         row["splits"] = results
     return row
 
 
+def openvino_runs(fp32_path: Path, int8_path: Path) -> list[tuple[str, Path, str]]:
+    """(name, file, precision) of the OpenVINO rows: fp32, int8, and bf16 ones where OpenVINO has
+    bf16 kernels on this CPU; none where OpenVINO is not installed."""
+    try:
+        from groundgrasp.onnx_export import openvino_has_bf16
+        bf16 = openvino_has_bf16()
+    except ImportError:
+        return []
+    runs = [("openvino_fp32", fp32_path, "fp32"), ("openvino_int8", int8_path, "fp32")]
+    if bf16:
+        runs += [("openvino_bf16", fp32_path, "bf16"), ("openvino_int8_bf16", int8_path, "bf16")]
+    return runs
+
+
 def speed(target: str, a) -> dict:
-    from groundgrasp.onnx_export import export_onnx, load_onnx, quantize_onnx
+    from groundgrasp.onnx_export import export_onnx, load_onnx, load_openvino, quantize_onnx
 
     model, image, tokens, d = example(target, a.backbone, a.size)
     g = torch.Generator().manual_seed(1)
@@ -140,6 +164,10 @@ def speed(target: str, a) -> dict:
             row["torch_fp32_ms"] = p50(lambda: model(image, tokens, d), a.calls)
             row["onnxruntime_fp32_ms"] = p50(lambda: fp32(image, tokens, d), a.calls)
             row["onnxruntime_int8_ms"] = p50(lambda: int8(image, tokens, d), a.calls)
+            for name, path, precision in openvino_runs(fp32_path, int8_path):
+                ov_model = load_openvino(path, a.threads, precision)
+                row[f"{name}_ms"] = p50(lambda m=ov_model: m(image, tokens, d), a.calls)
+                del ov_model
     print(json.dumps(row), flush=True)
     return row
 

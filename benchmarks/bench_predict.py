@@ -4,9 +4,13 @@ one image, p50 / p90 over many calls, per precision mode, optionally next to the
 Each (implementation, model, mode) runs in its own process (fresh memory, no cross-talk). Ours is
 timed twice: the bare forward (`forward_*`) and the whole `predict()` call from an RGB array
 (letterbox, tokenise, forward, warp back, decode grasps: `predict_*`). The release runs its own
-forward on the same input sizes. Random weights (timing does not depend on them).
+forward on the same input sizes. Random weights (timing does not depend on them). Modes: PyTorch
+fp32 / bf16 / bf16 + channels-last (/ + compile), and OpenVINO on the exported ONNX file
+(`ov_fp32`, `ov_bf16`, `ov_int8`, `ov_int8_bf16`: the fp32 or int8 graph, floats in fp32 or bf16;
+export, quantisation and compile times are recorded as `prepare_s`).
 
     python benchmarks/bench_predict.py --calls 20 --release-dir /tmp/release --release-rgs-dir /tmp/release_rgs
+    python benchmarks/bench_predict.py --modes fp32,bf16,bf16_cl,ov_bf16,ov_int8_bf16 --batches 1 --calls 10 ...
 
 `--release-dir` / `--release-rgs-dir`: checkouts of hjy-u/ETOG and hjy-u/ETRG-RGS outside this
 repository (with einops and loguru importable, e.g. from ../relpkgs). Also records artifact sizes
@@ -37,6 +41,10 @@ MODES = {  # name: (bf16, channels_last, compile)
     "bf16_cl": (True, True, False),
     "bf16_cl_compile": (True, True, True),
 }
+# OpenVINO on the exported ONNX file (needs `pip install -e ".[openvino]"`): name -> (int8, precision).
+# int8: the image encoders quantised by `quantize_onnx` (ranges from random frames here: timing
+# does not depend on them; agreement on a trained model is benchmarks/bench_onnx_int8.py's).
+OV_MODES = {"ov_fp32": (False, "fp32"), "ov_bf16": (False, "bf16"), "ov_int8": (True, "fp32"), "ov_int8_bf16": (True, "bf16")}
 CONTEXT = {"etog": 17, "etrg": 20, "etrg_w16": 20}
 TASK = {"etog": "res", "etrg": "rgs", "etrg_w16": "rgs"}
 # etrg_w16: ETRG-A with its depth branch at a quarter width (task.model.depth_width=16, the CPU
@@ -60,13 +68,18 @@ def worker_ours(args) -> dict:
     from groundgrasp import create_model
     from groundgrasp.inference import Predictor
 
-    bf16, cl, compile_ = MODES[args.mode]
     torch.manual_seed(0)
     model = create_model(TASK[args.target], "r50", image_size=args.size, **MODEL_KWARGS[args.target])
     reference = Predictor(model, precision="fp32")
-    predictor = Predictor(model, precision="bf16" if bf16 else "fp32", channels_last=cl, compile=compile_)
     out = {}
-    for n in (1, 8):
+    if args.mode in OV_MODES:
+        tmp = tempfile.TemporaryDirectory()
+        predictor, out["prepare_s"] = openvino_predictor(model, args, Path(tmp.name))
+    else:
+        bf16, cl, compile_ = MODES[args.mode]
+        # no frame cache: every timed call pays for its whole frame (bench_frame_cache.py times the cache)
+        predictor = Predictor(model, precision="bf16" if bf16 else "fp32", channels_last=cl, compile=compile_, frame_cache=0)
+    for n in args.batch_sizes:
         rgb, depth, sentences = _inputs(args.size, n, CONTEXT[args.target])
         d = depth if TASK[args.target] == "rgs" else None
         text = sentences[0] if n == 1 else sentences
@@ -99,6 +112,35 @@ def worker_ours(args) -> dict:
     return out
 
 
+def openvino_predictor(model, args, folder: Path):
+    """(Predictor on OpenVINO, seconds spent on export / quantisation / compile) for `args.mode`."""
+    from groundgrasp.inference import Predictor
+    from groundgrasp.onnx_export import export_onnx, load_openvino, quantize_onnx
+
+    int8, precision = OV_MODES[args.mode]
+    times = {}
+    t = time.perf_counter()
+    path = export_onnx(model, folder / "model.onnx")
+    times["export"] = time.perf_counter() - t
+    if int8:
+        g = torch.Generator().manual_seed(1)
+        tokens = torch.zeros(1, model.backbone.context_length, dtype=torch.long)
+        tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
+        feeds = []
+        for _ in range(4):
+            feed = {"image": torch.randn(1, 3, args.size, args.size, generator=g).numpy(), "tokens": tokens.numpy()}
+            if TASK[args.target] == "rgs":
+                feed["depth"] = torch.rand(1, 1, args.size, args.size, generator=g).numpy()
+            feeds.append(feed)
+        t = time.perf_counter()
+        path = quantize_onnx(path, folder / "model.int8.onnx", feeds)
+        times["quantize"] = time.perf_counter() - t
+    t = time.perf_counter()
+    predictor = Predictor(load_openvino(path, threads=args.threads, precision=precision), precision=precision)
+    times["compile"] = time.perf_counter() - t
+    return predictor, times
+
+
 def worker_release(args) -> dict:
     from bench_train import build_release, fake_batch
 
@@ -111,7 +153,7 @@ def worker_release(args) -> dict:
     # its ETRG eval forward calls .numpy() on its maps, which bf16 tensors refuse: hand it floats
     torch.Tensor.numpy = lambda self, *a, **k: numpy(self.float() if self.dtype == torch.bfloat16 else self, *a, **k)
     out = {}
-    for n in (1, 8):
+    for n in args.batch_sizes:
         batch = fake_batch(n, args.size, CONTEXT[args.target])
         times = []
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -150,6 +192,7 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batches", default="1,8", help="sentences per call about one image (1 and 8)")
     ap.add_argument("--release-dir", default=None, help="hjy-u/ETOG checkout (outside this repository)")
     ap.add_argument("--release-rgs-dir", default=None, help="hjy-u/ETRG-RGS checkout (outside this repository)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "predict_latency.json"))
@@ -158,6 +201,7 @@ def main() -> None:
     ap.add_argument("--target", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    args.batch_sizes = [int(b) for b in args.batches.split(",")]
     if args.worker:
         torch.set_num_threads(args.threads)
         torch.set_flush_denormal(True)
@@ -177,7 +221,8 @@ def main() -> None:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             path = f.name
         cmd = [sys.executable, __file__, "--worker", path, "--impl", impl, "--target", target, "--mode", mode,
-               "--size", str(args.size), "--calls", str(args.calls), "--warmup", str(args.warmup), "--threads", str(args.threads)]
+               "--size", str(args.size), "--calls", str(args.calls), "--warmup", str(args.warmup), "--threads", str(args.threads),
+               "--batches", args.batches]
         for flag, value in (("--release-dir", args.release_dir), ("--release-rgs-dir", args.release_rgs_dir)):
             if value:
                 cmd += [flag, value]
@@ -190,15 +235,16 @@ def main() -> None:
         r = {"impl": impl, "target": target, "mode": mode, **json.loads(Path(path).read_text()), "wall_s": time.time() - t0}
         os.unlink(path)
         results.append(r)
-        b1, b8 = r["batch1"], r["batch8"]
-        extra = f", predict p50 {b1['predict_p50_ms']:.0f} ms, bf16 diff {b1['max_abs_prob_diff_vs_fp32']:.2e}" if impl == "ours" else ""
+        b1 = r["batch1"]
+        extra = f", predict p50 {b1['predict_p50_ms']:.0f} ms, diff {b1['max_abs_prob_diff_vs_fp32']:.2e}" if impl == "ours" else ""
+        b8 = f"; 8 sentences p50 {r['batch8']['forward_p50_ms']:.0f} ms" if "batch8" in r else ""
         print(f"{impl:7s} {target} {mode:16s} batch1 p50 {b1['forward_p50_ms']:.0f} / p90 {b1['forward_p90_ms']:.0f} ms"
-              f"{extra}; 8 sentences p50 {b8['forward_p50_ms']:.0f} ms", flush=True)
+              f"{extra}{b8}", flush=True)
     report = {
         "benchmark": f"inference latency, RN50 at {args.size} px, random weights, batch 1 and 8 sentences for one image",
         "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count(), "threads": args.threads,
                     "torch": torch.__version__},
-        "calls": args.calls, "warmup": args.warmup,
+        "calls": args.calls, "warmup": args.warmup, "command": "python benchmarks/bench_predict.py " + " ".join(sys.argv[1:]),
         "results": results,
         "artifact_sizes": artifact_sizes(args.size),
     }

@@ -67,7 +67,17 @@ def run_training(out: Path, overrides: list[str], seed: int) -> dict:
     metrics = json.loads((out / "test_metrics.json").read_text())
     params = json.loads((out / "run_record.json").read_text()).get("parameters", {})
     return {"seed": seed, "command": " ".join(cmd[1:]), "wall_s": round(wall, 1), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
-            "machine": machine(), "parameters": params, "test_metrics": metrics}
+            "machine": machine(), "precision": precision_that_ran(out), "parameters": params, "test_metrics": metrics}
+
+
+def precision_that_ran(out: Path) -> dict:
+    """What `trainer.precision=auto` (and ETRG-B's `task.online.bf16=auto`) resolved to, from the
+    run's config.yaml: the same command runs bf16 on one CPU and fp32 on another."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(out / "config.yaml")
+    online = OmegaConf.select(cfg, "task.online.bf16")
+    return {"trainer": str(OmegaConf.select(cfg, "trainer.precision")), **({"online_bf16": bool(online)} if online is not None else {})}
 
 
 def machine() -> dict:

@@ -192,6 +192,7 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
     (within 1e-3), bf16 within the bf16 tolerance where the CPU has bf16 kernels, the int8 graph
     near fp32; inputs of another size and a missing OpenVINO are clear errors."""
     pytest.importorskip("openvino")
+    import groundgrasp.onnx_export
     from groundgrasp.onnx_export import (
         OnnxExportError,
         load_exported,
@@ -202,6 +203,7 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
     )
 
     model, path, tmp = exported
+    monkeypatch.setattr(groundgrasp.onnx_export, "OPENVINO_CACHE", tmp / "ov-cache")  # not the user's ~/.cache
     rng = np.random.default_rng(4)
     rgb = rng.integers(0, 255, (96, 150, 3), dtype=np.uint8)
     depth = rng.uniform(0.5, 1.0, (96, 150)).astype(np.float32)
@@ -245,7 +247,8 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
     cv2.imwrite(str(image), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(dpath), (depth * 1000).astype(np.uint16))
     run = subprocess.run([sys.executable, str(ROOT / "src" / "predict.py"), f"ckpt={path}", f"image={image}", f"depth={dpath}",
-                          "text=the red mug", "backend=openvino", f"out={tmp / 'ov_pred'}"], env=ENV, capture_output=True,
+                          "text=the red mug", "backend=openvino", f"out={tmp / 'ov_pred'}"],
+                         env={**ENV, "GROUNDGRASP_OPENVINO_CACHE": str(tmp / "ov-cache")}, capture_output=True,
                          text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     record = json.loads((tmp / "ov_pred" / "ov_scene.json").read_text())
@@ -253,3 +256,47 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
     monkeypatch.setitem(sys.modules, "openvino", None)  # as if not installed
     with pytest.raises(ImportError, match=r"pip install 'groundgrasp\[openvino\]'"):
         load_openvino(path)
+
+
+def test_openvino_compile_cache_is_per_precision_and_rebuilds_a_damaged_entry(exported, tmp_path):
+    """A restarted process loads the compiled model from the cache with the same answers; fp32
+    and bf16 compiles of one file never share an entry (OpenVINO's own key would: NaN answers);
+    a blob with flipped bytes is removed with a warning and rebuilt, never used."""
+    pytest.importorskip("openvino")
+    from groundgrasp.onnx_export import load_openvino, openvino_has_bf16
+
+    _, path, _ = exported
+    cache = tmp_path / "ov-cache"
+    g = torch.Generator().manual_seed(6)
+    image, depth = torch.randn(1, 3, 128, 128, generator=g), torch.rand(1, 1, 128, 128, generator=g)
+    tokens = torch.zeros(1, 20, dtype=torch.long)
+    tokens[0, :4] = torch.tensor([49406, 320, 1125, 49407])
+    precisions = ("fp32", "bf16") if openvino_has_bf16() else ("fp32",)
+    want = {p: load_openvino(path, 1, p, cache_dir=None)(image, tokens, depth).logits for p in precisions}
+    for p in precisions + precisions:  # each compiled into the cache, then loaded from it
+        got = load_openvino(path, 1, p, cache_dir=cache)(image, tokens, depth).logits
+        assert torch.isfinite(got).all() and (got - want[p]).abs().max() < 1e-5, p
+    folders = sorted(f.name for f in cache.iterdir())
+    assert len(folders) == len(precisions) and all(f"-{p}-t1-" in f for f, p in zip(folders, sorted(precisions)))
+    torch.save({"image": image, "tokens": tokens, "depth": depth}, tmp_path / "inputs.pt")
+    code = ("import torch, sys; from groundgrasp.onnx_export import load_openvino; x = torch.load(sys.argv[1]); "
+            f"m = load_openvino({str(path)!r}, 1, 'fp32', cache_dir={str(cache)!r}); "
+            "torch.save(m(x['image'], x['tokens'], x['depth']).logits, sys.argv[2])")
+    child = subprocess.run([sys.executable, "-c", code, str(tmp_path / "inputs.pt"), str(tmp_path / "out.pt")], env=ENV,
+                           capture_output=True, text=True, timeout=300)
+    assert child.returncode == 0, child.stderr[-2000:]
+    assert (torch.load(tmp_path / "out.pt") - want["fp32"]).abs().max() < 1e-5
+    blob = next((cache / next(f for f in folders if "-fp32-" in f)).glob("*.blob"))
+    blob.chmod(0o644)
+    data = bytearray(blob.read_bytes())
+    for i in range(len(data) // 2, len(data) // 2 + 4096):  # damaged in place: same size, OpenVINO alone would load it
+        data[i] ^= 0xFF
+    blob.write_bytes(bytes(data))
+    with pytest.warns(RuntimeWarning, match="does not match its recorded SHA-256"):
+        got = load_openvino(path, 1, "fp32", cache_dir=cache)(image, tokens, depth).logits
+    assert (got - want["fp32"]).abs().max() < 1e-5
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the rebuilt entry passes its check
+        load_openvino(path, 1, "fp32", cache_dir=cache)

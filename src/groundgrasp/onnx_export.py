@@ -23,6 +23,7 @@ is a measurement (`benchmarks/bench_onnx_int8.py`), not a guarantee.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -318,11 +319,26 @@ class OnnxModel(_ExportedModel):
         return self.session.run(None, feed)
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def openvino_has_bf16() -> bool:
     """Whether OpenVINO's CPU plugin has native bfloat16 kernels here (AMX or AVX-512 BF16)."""
     import openvino as ov
 
     return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+# OpenVINO's compiled models, cached across processes (a restarted robot process skips the
+# compile: 10-20 s for RN50); keyed by OpenVINO on the model file, the CPU and the settings.
+OPENVINO_CACHE = Path(os.environ.get("GROUNDGRASP_OPENVINO_CACHE", "~/.cache/groundgrasp/openvino")).expanduser()
 
 
 class OpenVinoModel(_ExportedModel):
@@ -332,11 +348,16 @@ class OpenVinoModel(_ExportedModel):
     with `precision="bf16"`, the float parts in bfloat16 (AMX / AVX-512 BF16). `precision="fp32"`
     keeps floats in fp32 (outputs within 1e-3 of PyTorch fp32, tested). On a CPU without bf16
     kernels, "bf16" is refused rather than emulated: OpenVINO would run it slower than fp32.
+    `cache_dir`: where compiled models are kept for the next process ("auto":
+    `$GROUNDGRASP_OPENVINO_CACHE`, default ~/.cache/groundgrasp/openvino; None: no cache;
+    one folder per file, precision and thread count). A cache entry that fails its SHA-256 check
+    or that OpenVINO cannot read is removed with a warning and rebuilt.
     """
 
     backend = "openvino"
 
-    def __init__(self, path: str | Path, threads: int | None = None, precision: str = "fp32"):
+    def __init__(self, path: str | Path, threads: int | None = None, precision: str = "fp32",
+                 cache_dir: str | Path | None = "auto"):
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision={precision!r}: choose fp32 or bf16")
         try:
@@ -352,9 +373,54 @@ class OpenVinoModel(_ExportedModel):
         config = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32", "PERFORMANCE_HINT": "LATENCY"}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
-        self.compiled = ov.Core().compile_model(str(self.path), "CPU", config)
+        self.cache_dir = OPENVINO_CACHE if cache_dir == "auto" else (Path(cache_dir).expanduser() if cache_dir else None)
+        self.compiled = self._compile(ov.Core(), config)
         self.request = self.compiled.create_infer_request()
         self._outputs = [self.compiled.output(name) for name in self.meta["outputs"]]
+
+    def _compile(self, core, config: dict):
+        """Compile, through the cache when there is one. OpenVINO's cache key leaves out the
+        precision hint (a bf16 compile then loads an fp32 blob and answers NaN: measured) and it
+        loads a blob with flipped bytes without noticing (other outputs: measured), so each
+        (file, precision, threads, OpenVINO version) gets its own folder and each blob a SHA-256
+        kept beside it; a blob that does not match is removed, with a warning, and rebuilt."""
+        if self.cache_dir is None:
+            return core.compile_model(str(self.path), "CPU", config)
+        import re
+
+        import openvino as ov
+
+        version = re.sub(r"[^A-Za-z0-9.]+", "_", ov.__version__)  # e.g. "2026.5.0-23836-f36b4c17f38-releases/2026/5"
+        key = f"{_sha256(self.path)[:16]}-{self.precision}-t{config.get('INFERENCE_NUM_THREADS', 'all')}-ov{version}"
+        folder = self.cache_dir / key
+        folder.mkdir(parents=True, exist_ok=True)
+        record_path = folder / "blobs.sha256.json"
+        try:
+            record = json.loads(record_path.read_text())
+        except (OSError, ValueError):
+            record = {}
+        for blob in sorted(folder.glob("*.blob")):
+            if record.get(blob.name) != _sha256(blob):
+                import warnings
+
+                warnings.warn(f"OpenVINO compile cache entry {blob} does not match its recorded SHA-256 (a partial write or "
+                              "a damaged file): removing it and compiling again", RuntimeWarning, stacklevel=4)
+                blob.unlink(missing_ok=True)
+        cached = {**config, "CACHE_DIR": str(folder)}
+        try:
+            compiled = core.compile_model(str(self.path), "CPU", cached)
+        except RuntimeError as e:  # a blob OpenVINO cannot read (another build's format)
+            import warnings
+
+            warnings.warn(f"OpenVINO could not use its compile cache in {folder} ({str(e).splitlines()[0][:200]}): "
+                          "removing it and compiling again", RuntimeWarning, stacklevel=4)
+            for blob in folder.glob("*.blob"):
+                blob.unlink(missing_ok=True)
+            compiled = core.compile_model(str(self.path), "CPU", cached)
+        tmp = record_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({b.name: _sha256(b) for b in sorted(folder.glob("*.blob"))}))
+        tmp.replace(record_path)
+        return compiled
 
     def _run_one(self, feed):
         out = self.request.infer(feed)
@@ -430,5 +496,6 @@ def load_onnx(path: str | Path, threads: int | None = None) -> OnnxModel:
     return OnnxModel(path, threads)
 
 
-def load_openvino(path: str | Path, threads: int | None = None, precision: str = "fp32") -> OpenVinoModel:
-    return OpenVinoModel(path, threads, precision)
+def load_openvino(path: str | Path, threads: int | None = None, precision: str = "fp32",
+                  cache_dir: str | Path | None = "auto") -> OpenVinoModel:
+    return OpenVinoModel(path, threads, precision, cache_dir)
