@@ -184,6 +184,13 @@ class Predictor:
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.forward = torch.compile(self.model, dynamic=False) if compile else self.model
+        # Build the tokenizer now (its import pulls in open_clip: ~2 s in a process that has not
+        # built a PyTorch model), so the first question costs what any question costs.
+        from .data.tokenizer import tokenize
+
+        tokenize("warm-up", self.model.backbone.context_length)
+        if getattr(self.model, "use_depth", False):
+            from .data.ocid_vlg import normalise_depth  # noqa: F401
 
     @property
     def device(self) -> torch.device:

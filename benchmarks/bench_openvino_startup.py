@@ -1,0 +1,87 @@
+"""Start-up of a restarted process on the OpenVINO backend: how long a new process takes from
+loading an exported ETRG-A (RN50 + depth, 416 px, random weights) to its first answer, with
+OpenVINO's compile cache cold (first process ever) and warm (every later one), against the
+plain call of a warm predictor.
+
+    python benchmarks/bench_openvino_startup.py --out benchmarks/results/openvino_startup.json
+
+Each process: `load_openvino(file, threads, precision, cache_dir)` (reads the file, checks the
+cache entry's SHA-256, compiles or loads the compiled blob), then three `predict()` calls on one
+OCID-sized frame; `load_s` + `first_call_s` is the start-up, `plain_call_s` the third call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from machine import cpu_flags, cpu_model  # noqa: E402
+
+CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import numpy as np
+from groundgrasp.inference import Predictor
+from groundgrasp.onnx_export import load_openvino
+path, threads, precision, cache = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+t1 = time.perf_counter()
+predictor = Predictor(load_openvino(path, threads, precision, cache_dir=cache), precision=precision)
+t2 = time.perf_counter()
+rng = np.random.default_rng(0)
+rgb = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+depth = rng.uniform(0.5, 1.0, (480, 640)).astype(np.float32)
+calls = []
+for _ in range(3):
+    t = time.perf_counter()
+    predictor(rgb, "the red mug on the left", depth)
+    calls.append(time.perf_counter() - t)
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "first_call_s": calls[0], "plain_call_s": calls[2]}))
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--precision", default="bf16")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--restarts", type=int, default=3, help="warm-cache processes after the cold one")
+    ap.add_argument("--size", type=int, default=416)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    from groundgrasp import create_model
+    from groundgrasp.onnx_export import export_onnx
+
+    torch.manual_seed(0)
+    model = create_model("rgs", "r50", image_size=a.size, depth_weights=None)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(model, Path(tmp) / "etrg_r50.onnx")
+        cache = Path(tmp) / "cache"
+        for i in range(1 + a.restarts):
+            proc = subprocess.run([sys.executable, "-c", CHILD, str(path), str(a.threads), a.precision, str(cache)],
+                                  capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+            if proc.returncode != 0:
+                raise SystemExit(proc.stderr[-2000:])
+            row = {"cache": "cold" if i == 0 else "warm", **json.loads(proc.stdout.strip().splitlines()[-1])}
+            row["startup_beyond_plain_s"] = row["load_s"] + row["first_call_s"] - row["plain_call_s"]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    report = {"benchmark": f"restarted-process start-up, OpenVINO {a.precision}, ETRG-A RN50 + depth, {a.size} px",
+              "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count(), "threads": a.threads},
+              "command": "python benchmarks/bench_openvino_startup.py " + " ".join(sys.argv[1:]), "when": time.strftime("%Y-%m-%d"),
+              "processes": rows}
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
