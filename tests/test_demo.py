@@ -83,7 +83,8 @@ def test_demo_in_a_real_browser(artifact, tmp_path):
             browser = p.chromium.launch(executable_path=chromium, headless=True, args=["--no-sandbox", "--disable-gpu"])
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             page.goto(url, wait_until="networkidle")
-            assert "synthetic OCID-VLG examples" in page.inner_text("body")  # the bundled examples are offered
+            # Gradio renders after its scripts run: "networkidle" can still see its "Loading..." page (seen in CI)
+            page.wait_for_selector("text=synthetic OCID-VLG examples", timeout=60_000)  # the bundled examples are offered
             page.set_input_files("#image input[type=file]", str(image))
             page.wait_for_selector("#image img", timeout=30_000)  # the upload's preview
             page.fill("#text textarea", "the red mug on the left")

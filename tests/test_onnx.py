@@ -254,8 +254,11 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
     record = json.loads((tmp / "ov_pred" / "ov_scene.json").read_text())
     assert record["predictions"][0]["mask_area"] == Predictor(model)(rgb, "the red mug", depth=str(dpath)).area
     monkeypatch.setitem(sys.modules, "openvino", None)  # as if not installed
-    with pytest.raises(ImportError, match=r"pip install 'groundgrasp\[openvino\]'"):
+    with pytest.raises(ImportError, match=r"openvino is not installed .* pip install 'groundgrasp\[openvino\]'"):
         load_openvino(path)
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    with pytest.raises(ImportError, match=r"onnxruntime is not installed .* pip install 'groundgrasp\[onnx\]'"):
+        load_onnx(path)
 
 
 def test_openvino_compile_cache_is_per_precision_and_rebuilds_a_damaged_entry(exported, tmp_path):

@@ -170,8 +170,9 @@ class Predictor:
             raise ValueError(f"backend={backend!r}, but the model given is already an exported {self.backend} model")
         if self.backend != "torch":
             if channels_last or compile or (precision != "fp32" and self.backend != "openvino"):
-                raise ValueError(f"the {self.backend} backend runs the exported fp32 graph: precision, channels_last and "
-                                 "compile are PyTorch options" + (" (precision also OpenVINO's)" if self.backend == "onnxruntime" else ""))
+                options = "channels_last and compile are" if self.backend == "openvino" else "precision, channels_last and compile are"
+                raise ValueError(f"the {self.backend} backend runs the exported graph as exported: {options} PyTorch options"
+                                 + ("" if self.backend == "openvino" else "; for bf16 from an exported .onnx, use backend='openvino'"))
             if isinstance(model, OpenVinoModel) and model.precision != precision:
                 raise ValueError(f"this OpenVINO model was compiled for precision={model.precision!r}, not {precision!r}: "
                                  f"load it with load_openvino(..., precision={precision!r})")

@@ -38,6 +38,17 @@ class OnnxExportError(RuntimeError):
     pass
 
 
+def _require(module: str, extra: str):
+    """`import module`, or an ImportError that names the extra providing it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ImportError(f"{module} is not installed (it comes with the {extra!r} extra): pip install 'groundgrasp[{extra}]' "
+                          f"(from a checkout: pip install -e \".[{extra}]\")") from e
+
+
 class _Outputs(nn.Module):
     """The model with tensor outputs only (ONNX has no dataclasses)."""
 
@@ -306,8 +317,7 @@ class OnnxModel(_ExportedModel):
     backend = "onnxruntime"
 
     def __init__(self, path: str | Path, threads: int | None = None):
-        import onnxruntime as ort
-
+        ort = _require("onnxruntime", "onnx")
         self.path = Path(path).expanduser()
         self._read_meta(_onnx_metadata(self.path))
         options = ort.SessionOptions()
@@ -337,7 +347,7 @@ def openvino_has_bf16() -> bool:
 
 
 # OpenVINO's compiled models, cached across processes (a restarted robot process skips the
-# compile: 10-20 s for RN50); keyed by OpenVINO on the model file, the CPU and the settings.
+# compile: 10-20 s for RN50); one folder per file, precision and threads (OpenVinoModel._compile).
 OPENVINO_CACHE = Path(os.environ.get("GROUNDGRASP_OPENVINO_CACHE", "~/.cache/groundgrasp/openvino")).expanduser()
 
 
@@ -360,10 +370,7 @@ class OpenVinoModel(_ExportedModel):
                  cache_dir: str | Path | None = "auto"):
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision={precision!r}: choose fp32 or bf16")
-        try:
-            import openvino as ov
-        except ImportError as e:
-            raise ImportError("the openvino backend needs OpenVINO: pip install 'groundgrasp[openvino]'") from e
+        ov = _require("openvino", "openvino")
         self.path = Path(path).expanduser()
         self._read_meta(_onnx_metadata(self.path))
         if precision == "bf16" and not openvino_has_bf16():
