@@ -386,9 +386,10 @@ class OpenVinoModel(_ExportedModel):
         self._outputs = [self.compiled.output(name) for name in self.meta["outputs"]]
 
     def _compile(self, core, config: dict):
-        """Compile, through the cache when there is one. OpenVINO's cache key leaves out the
-        precision hint (a bf16 compile then loads an fp32 blob and answers NaN: measured) and it
-        loads a blob with flipped bytes without noticing (other outputs: measured), so each
+        """Compile, through the cache when there is one. In one shared CACHE_DIR, OpenVINO gave an
+        fp32 and a bf16 compile of one file the same blob, and the bf16 model answered NaN
+        (measured); it also loads a blob with flipped bytes without noticing (other outputs:
+        measured). So each
         (file, precision, threads, OpenVINO version) gets its own folder and each blob a SHA-256
         kept beside it; a blob that does not match is removed, with a warning, and rebuilt."""
         if self.cache_dir is None:
