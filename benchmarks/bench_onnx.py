@@ -48,6 +48,19 @@ def example(target: str, backbone: str, size: int):
     return model, image, tokens, depth if task == "rgs" else None
 
 
+def random_feeds(size: int, tokens: torch.Tensor, with_depth: bool, n: int = 4, seed: int = 1) -> list[dict]:
+    """`n` seeded random ONNX feeds (one image, one sentence): calibration frames for timing an
+    int8 graph, whose cost does not depend on its ranges."""
+    g = torch.Generator().manual_seed(seed)
+    feeds = []
+    for _ in range(n):
+        feed = {"image": torch.randn(1, 3, size, size, generator=g).numpy(), "tokens": tokens.numpy()}
+        if with_depth:
+            feed["depth"] = torch.rand(1, 1, size, size, generator=g).numpy()
+        feeds.append(feed)
+    return feeds
+
+
 def measure(target: str, a) -> dict:
     from groundgrasp.onnx_export import export_onnx, load_onnx
 

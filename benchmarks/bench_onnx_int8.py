@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_onnx import example, p50  # noqa: E402
+from bench_onnx import example, p50, random_feeds  # noqa: E402
 from machine import cpu_flags, cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,16 +146,10 @@ def speed(target: str, a) -> dict:
     from groundgrasp.onnx_export import export_onnx, load_onnx, load_openvino, quantize_onnx
 
     model, image, tokens, d = example(target, a.backbone, a.size)
-    g = torch.Generator().manual_seed(1)
     row: dict = {"target": target, "backbone": a.backbone, "size": a.size}
     with tempfile.TemporaryDirectory() as tmp:
         fp32_path = export_onnx(model, Path(tmp) / "model.onnx")
-        feeds = []
-        for _ in range(4):  # ranges do not change the arithmetic's cost
-            feed = {"image": torch.randn(1, 3, a.size, a.size, generator=g).numpy(), "tokens": tokens.numpy()}
-            if d is not None:
-                feed["depth"] = torch.rand(1, 1, a.size, a.size, generator=g).numpy()
-            feeds.append(feed)
+        feeds = random_feeds(a.size, tokens, d is not None)
         t = time.perf_counter()
         int8_path = quantize_onnx(fp32_path, Path(tmp) / "model.int8.onnx", feeds)
         row["quantize_s"] = time.perf_counter() - t

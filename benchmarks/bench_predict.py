@@ -123,15 +123,11 @@ def openvino_predictor(model, args, folder: Path):
     path = export_onnx(model, folder / "model.onnx")
     times["export"] = time.perf_counter() - t
     if int8:
-        g = torch.Generator().manual_seed(1)
+        from bench_onnx import random_feeds
+
         tokens = torch.zeros(1, model.backbone.context_length, dtype=torch.long)
         tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
-        feeds = []
-        for _ in range(4):
-            feed = {"image": torch.randn(1, 3, args.size, args.size, generator=g).numpy(), "tokens": tokens.numpy()}
-            if TASK[args.target] == "rgs":
-                feed["depth"] = torch.rand(1, 1, args.size, args.size, generator=g).numpy()
-            feeds.append(feed)
+        feeds = random_feeds(args.size, tokens, TASK[args.target] == "rgs")
         t = time.perf_counter()
         path = quantize_onnx(path, folder / "model.int8.onnx", feeds)
         times["quantize"] = time.perf_counter() - t

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -381,23 +383,20 @@ class OpenVinoModel(_ExportedModel):
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
         self.cache_dir = OPENVINO_CACHE if cache_dir == "auto" else (Path(cache_dir).expanduser() if cache_dir else None)
-        self.compiled = self._compile(ov.Core(), config)
+        self.compiled = self._compile(ov, config)
         self.request = self.compiled.create_infer_request()
         self._outputs = [self.compiled.output(name) for name in self.meta["outputs"]]
 
-    def _compile(self, core, config: dict):
+    def _compile(self, ov, config: dict):
         """Compile, through the cache when there is one. In one shared CACHE_DIR, OpenVINO gave an
         fp32 and a bf16 compile of one file the same blob, and the bf16 model answered NaN
         (measured); it also loads a blob with flipped bytes without noticing (other outputs:
-        measured). So each
-        (file, precision, threads, OpenVINO version) gets its own folder and each blob a SHA-256
-        kept beside it; a blob that does not match is removed, with a warning, and rebuilt."""
+        measured). So each (file, precision, threads, OpenVINO version) gets its own folder and
+        each blob a SHA-256 kept beside it; a blob that does not match is removed, with a warning,
+        and rebuilt."""
+        core = ov.Core()
         if self.cache_dir is None:
             return core.compile_model(str(self.path), "CPU", config)
-        import re
-
-        import openvino as ov
-
         version = re.sub(r"[^A-Za-z0-9.]+", "_", ov.__version__)  # e.g. "2026.5.0-23836-f36b4c17f38-releases/2026/5"
         key = f"{_sha256(self.path)[:16]}-{self.precision}-t{config.get('INFERENCE_NUM_THREADS', 'all')}-ov{version}"
         folder = self.cache_dir / key
@@ -407,27 +406,30 @@ class OpenVinoModel(_ExportedModel):
             record = json.loads(record_path.read_text())
         except (OSError, ValueError):
             record = {}
+        verified = {}  # blobs that passed: not hashed again after the compile
         for blob in sorted(folder.glob("*.blob")):
-            if record.get(blob.name) != _sha256(blob):
-                import warnings
-
-                warnings.warn(f"OpenVINO compile cache entry {blob} does not match its recorded SHA-256 (a partial write or "
-                              "a damaged file): removing it and compiling again", RuntimeWarning, stacklevel=4)
-                blob.unlink(missing_ok=True)
+            digest = _sha256(blob)
+            if record.get(blob.name) == digest:
+                verified[blob.name] = digest
+                continue
+            warnings.warn(f"OpenVINO compile cache entry {blob} does not match its recorded SHA-256 (a partial write or "
+                          "a damaged file): removing it and compiling again", RuntimeWarning, stacklevel=4)
+            blob.unlink(missing_ok=True)
         cached = {**config, "CACHE_DIR": str(folder)}
         try:
             compiled = core.compile_model(str(self.path), "CPU", cached)
         except RuntimeError as e:  # a blob OpenVINO cannot read (another build's format)
-            import warnings
-
             warnings.warn(f"OpenVINO could not use its compile cache in {folder} ({str(e).splitlines()[0][:200]}): "
                           "removing it and compiling again", RuntimeWarning, stacklevel=4)
             for blob in folder.glob("*.blob"):
                 blob.unlink(missing_ok=True)
+            verified = {}
             compiled = core.compile_model(str(self.path), "CPU", cached)
-        tmp = record_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({b.name: _sha256(b) for b in sorted(folder.glob("*.blob"))}))
-        tmp.replace(record_path)
+        now = {b.name: verified.get(b.name) or _sha256(b) for b in sorted(folder.glob("*.blob"))}
+        if now != record:  # a new blob was written (or an old record was incomplete)
+            tmp = record_path.with_name(f".{record_path.name}.{os.getpid()}.tmp")  # processes may share the folder
+            tmp.write_text(json.dumps(now))
+            tmp.replace(record_path)
         return compiled
 
     def _run_one(self, feed):
