@@ -27,12 +27,16 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import cpu_flags, cpu_model  # noqa: E402
+
 MODES = {  # name: (autocast bf16, channels_last, torch.compile)
     "fp32": (False, False, False),
     "bf16": (True, False, False),
     "fp32_cl": (False, True, False),
     "bf16_cl": (True, True, False),
     "bf16_cl_compile": (True, True, True),
+    "bf16_cl_fast": (True, True, False),  # ours with fast_training=true (cheaper dropout, CLIP stored in bf16)
 }
 
 
@@ -134,6 +138,14 @@ def worker(args) -> dict:
         model, step, infer = build_ours(args.target, args.backbone, args.size)
     batch = fake_batch(args.batch, args.size, CONTEXT[args.target])
     eval_batch = fake_batch(args.eval_batch or args.batch, args.size, CONTEXT[args.target])
+    if args.mode.endswith("_fast"):
+        if args.impl == "release":
+            raise SystemExit(f"mode {args.mode} is groundgrasp's fast_training=true; the release has none")
+        from groundgrasp.modules.fast_training import freeze_in_bf16, use_fast_training_kernels
+
+        use_fast_training_kernels(model)  # as GroundingTask(fast_training=True) does
+        if bf16:
+            freeze_in_bf16(model)
     if cl:
         model = model.to(memory_format=torch.channels_last)
         for b in (batch, eval_batch):
@@ -199,7 +211,8 @@ def main() -> None:
     modes = args.modes.split(",")
     runs = [("ours", m, b, t) for t in targets for b in args.backbones.split(",") for m in modes]
     if args.release_dir:
-        runs = [("release", m, "r50", t) for t in targets if t in ("etog", "etrg") for m in modes if not m.endswith("compile")] + runs
+        runs = [("release", m, "r50", t) for t in targets if t in ("etog", "etrg") for m in modes
+                if not m.endswith(("compile", "_fast"))] + runs
     results = []
     for impl, mode, bb, target in runs:
         cmd = [sys.executable, __file__, "--worker", impl, mode, bb, target, "--batch", str(args.batch),
@@ -219,21 +232,28 @@ def main() -> None:
               f"eval {res['eval_samples_per_s']:.2f} samples/s  peak {res['peak_rss_mb']:.0f} MB", flush=True)
     ratios = {}
     for target in targets:  # ours (with or without depth) against the release's fp32 run of that model
-        base = next((r for r in results if r["impl"] == "release" and r["mode"] == "fp32"
-                     and r["target"] == ("etrg" if target.startswith("etrg") else target)), None)
+        release = [r for r in results if r["impl"] == "release" and r["target"] == ("etrg" if target.startswith("etrg") else target)]
+        base = next((r for r in release if r["mode"] == "fp32"), None)
         if not base:
             continue
+        best = max(release, key=lambda r: r["train_samples_per_s"])  # the release's fastest training mode
         for r in results:
             if r["impl"] == "ours" and r["target"] == target:
                 key = f"{target}/{r['mode']}"
                 ratios[key] = {"train_speedup_vs_release_fp32": r["train_samples_per_s"] / base["train_samples_per_s"],
                                "eval_speedup_vs_release_fp32": r["eval_samples_per_s"] / base["eval_samples_per_s"],
-                               "peak_memory_ratio_vs_release_fp32": r["peak_rss_mb"] / base["peak_rss_mb"]}
+                               "peak_memory_ratio_vs_release_fp32": r["peak_rss_mb"] / base["peak_rss_mb"],
+                               "release_best_train_mode": best["mode"],
+                               "train_speedup_vs_release_best": r["train_samples_per_s"] / best["train_samples_per_s"],
+                               "peak_memory_ratio_vs_release_best": r["peak_rss_mb"] / best["peak_rss_mb"]}
                 print(f"ours {key}: {ratios[key]['train_speedup_vs_release_fp32']:.2f}x release fp32 training samples/s, "
-                      f"{ratios[key]['peak_memory_ratio_vs_release_fp32']:.2f}x its peak memory")
+                      f"{ratios[key]['peak_memory_ratio_vs_release_fp32']:.2f}x its peak memory; "
+                      f"{ratios[key]['train_speedup_vs_release_best']:.2f}x / {ratios[key]['peak_memory_ratio_vs_release_best']:.2f}x "
+                      f"against its fastest mode ({best['mode']})")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"machine": {"cpu_threads": args.threads, "platform": platform.platform(), "torch": torch.__version__},
+    out.write_text(json.dumps({"machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cpu_threads": args.threads,
+                                           "platform": platform.platform(), "torch": torch.__version__},
                                "batch": args.batch, "eval_batch": args.eval_batch or args.batch, "size": args.size,
                                "results": results, "ratios": ratios}, indent=2))
     print(f"wrote {out}")

@@ -60,11 +60,17 @@ class GroundingTask(L.LightningModule):
         scheduler: dict[str, Any] | None = None,
         metrics: dict[str, Any] | None = None,
         channels_last: bool = False,
+        fast_training: bool = False,
     ):
         super().__init__()
         self.save_hyperparameters()
         self.model = model_from_config(model)
         self.channels_last = channels_last
+        self.fast_training = bool(fast_training)
+        if self.fast_training:  # cheaper dropout and attention kernels (modules/fast_training.py)
+            from ..modules.fast_training import use_fast_training_kernels
+
+            use_fast_training_kernels(self.model)
         if channels_last:  # faster convolutions on CPU (oneDNN) and GPU alike
             self.model.to(memory_format=torch.channels_last)
         self.optimizer_cfg = {"lr": 5e-5, "weight_decay": 0.01, **(optimizer or {})}
@@ -93,6 +99,17 @@ class GroundingTask(L.LightningModule):
     def decode(self, grasp_maps: np.ndarray, top_n: int):
         """Top-N grasps of one sample's (4, H, W) quality / sin / cos / width maps."""
         return decode_grasps(*grasp_maps, top_n=top_n, **self.decode_cfg)
+
+    def setup(self, stage: str) -> None:
+        # not for task=rga: its simulator evaluation after training runs the model without autocast
+        if (self.fast_training and stage == "fit" and str(self.trainer.precision).startswith("bf16")
+                and self.model.task != "rga"):
+            from ..modules.fast_training import freeze_in_bf16
+
+            # for the rest of this process: testing after training runs in the same precision
+            saved = freeze_in_bf16(self.model)
+            if saved:
+                print(f"fast_training: frozen CLIP stored in bf16 ({saved / 2**20:.0f} MiB less)", flush=True)
 
     # -- steps -----------------------------------------------------------------------------
     def forward(self, batch: dict[str, Any]):

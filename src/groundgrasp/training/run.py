@@ -149,6 +149,7 @@ def build_module(cfg: DictConfig) -> GroundingTask:
         scheduler=OmegaConf.to_container(cfg.task.scheduler, resolve=True),
         metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True),
         channels_last=bool(cfg.get("channels_last", False)),
+        fast_training=bool(cfg.get("fast_training", False)),
     )
 
 
