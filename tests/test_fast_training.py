@@ -74,7 +74,7 @@ def tiny_task(fast_training=True, **backbone):
                          optimizer={"lr": 1e-3}, fast_training=fast_training)
 
 
-def test_swapped_kernels_keep_the_state_dict_and_eval_outputs():
+def test_swapped_kernels_keep_the_state_dict_and_the_outputs():
     torch.manual_seed(0)
     plain = tiny_task(fast_training=False).model.eval()
     reference = {k: v.clone() for k, v in plain.state_dict().items()}
@@ -84,10 +84,11 @@ def test_swapped_kernels_keep_the_state_dict_and_eval_outputs():
     n = use_fast_training_kernels(plain)
     assert n > 0 and any(isinstance(m, FastDropout) for m in plain.modules())
     assert not any(type(m) in (nn.Dropout, nn.MultiheadAttention) for m in plain.modules())
+    assert plain.projector.tap_matmul
     after = plain.state_dict()
     assert list(after) == list(reference) and all(torch.equal(after[k], reference[k]) for k in reference)
-    with torch.no_grad():
-        assert torch.equal(plain(image, tokens).logits, before)
+    with torch.no_grad():  # the same outputs up to rounding (the projector's taps sum in another order)
+        assert torch.allclose(plain(image, tokens).logits, before, atol=1e-4)
 
 
 def test_frozen_clip_in_bf16_and_where_it_is_refused():
@@ -112,3 +113,20 @@ def test_fast_training_run_in_bf16_is_repeatable(synthetic_root, tmp_path, capsy
     assert "frozen CLIP stored in bf16" in capsys.readouterr().out
     assert torch.isfinite(torch.tensor(runs[0]["train/loss"]))
     assert runs[0] == runs[1]  # same seed, same numbers
+
+
+@pytest.mark.parametrize("maps", [1, 5])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_projector_taps_equal_the_grouped_convolution(maps, channels_last):
+    from groundgrasp.modules.decoder import DynamicKernelProjector
+
+    torch.manual_seed(0)
+    projector = DynamicKernelProjector(32, 16, num_maps=maps).eval()
+    features, sentence = torch.randn(3, 16, 6, 7), torch.randn(3, 32)
+    if channels_last:
+        features = features.contiguous(memory_format=torch.channels_last)
+    want = projector(features, sentence)
+    projector.tap_matmul = True
+    got = projector(features, sentence)
+    assert got.shape == want.shape == (3, maps, 24, 28)
+    assert torch.allclose(got, want, atol=1e-5)

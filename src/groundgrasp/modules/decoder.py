@@ -146,6 +146,26 @@ class DynamicKernelProjector(nn.Module):
             nn.Conv2d(out, out * num_maps, 1),
         )
         self.txt = nn.Linear(sentence_dim, out * kernel * kernel + num_maps)
+        # fast_training: the same convolution as one batched matrix product per sample and a shifted
+        # sum of its kernel taps (no copies of the H/4 features; equal up to rounding)
+        self.tap_matmul = False
+
+    def _taps(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """The per-sample convolution as (pixels x maps, channels) @ (channels, taps), then the
+        taps' products summed at their offsets (zero padding). In channels-last memory the first
+        view is free: the grouped convolution below copies the whole H/4 tensor twice."""
+        b, cm, h, w = x.shape
+        m, k = self.num_maps, self.kernel
+        c = cm // m
+        pixels = x.permute(0, 2, 3, 1).reshape(b, h * w * m, c)  # (b, pixels x maps, channels)
+        products = torch.bmm(pixels, weight.reshape(b, c, k * k).to(pixels.dtype)).view(b, h, w, m, k, k)
+        r = k // 2
+        products = F.pad(products.permute(0, 3, 4, 5, 1, 2), (r, r, r, r))  # (b, m, ky, kx, h + 2r, w + 2r)
+        out = 0
+        for ky in range(k):
+            for kx in range(k):  # output (y, x) takes tap (ky, kx) of input (y + ky - r, x + kx - r)
+                out = out + products[:, :, ky, kx, ky : ky + h, kx : kx + w]
+        return out
 
     def forward(self, fc: torch.Tensor, sentence: torch.Tensor) -> torch.Tensor:
         """(B, num_maps, H/4, W/4) logits."""
@@ -155,6 +175,8 @@ class DynamicKernelProjector(nn.Module):
         params = self.txt(sentence)
         weight = params[:, : -self.num_maps].reshape(b, c, self.kernel, self.kernel)
         bias = params[:, -self.num_maps :]
+        if self.tap_matmul:
+            return self._taps(x, weight) + bias[:, :, None, None]
         # One grouped conv over batch and maps: group (i, m) is sample i's map m with sample i's kernel.
         x = x.reshape(b, self.num_maps, c, h, w).reshape(1, b * self.num_maps * c, h, w)
         weight = weight[:, None].expand(b, self.num_maps, c, self.kernel, self.kernel).reshape(b * self.num_maps, c, self.kernel, self.kernel)

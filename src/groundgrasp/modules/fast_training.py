@@ -11,6 +11,9 @@ whenever dropout is on (its fused kernels do not do dropout on CPU). So, while t
 - `FastDropoutAttention` (nn.MultiheadAttention's subclass, same parameters and state-dict keys)
   computes attention with a plain softmax and `fast_dropout` on its weights in training; in eval
   mode, or without dropout, it is nn.MultiheadAttention's own forward;
+- `DynamicKernelProjector` computes its per-sample convolution as a batched matrix product and a
+  shifted sum of the kernel's taps (`tap_matmul`): the grouped convolution copied the whole H/4
+  feature tensor twice (ETRG-A: 5 x 256 channels at 104 x 104; a seventh of a training step);
 - the frozen CLIP is stored in bf16 when training in bf16 (`freeze_in_bf16`), instead of being
   cast again by autocast at every use (its fp32 copy was also the bulk of the frozen memory).
 
@@ -25,23 +28,30 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .decoder import DynamicKernelProjector
+
 _SLICES = 65536  # mask resolution: 16-bit slices
 
 
-def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
-    """Dropout (zero with probability ~p, scale the rest by 1 / (1 - p)) with masks from 16-bit
-    slices of 64-bit random words."""
-    t = round(p * _SLICES)
-    if t <= 0:
-        return x
-    if t >= _SLICES:
-        return torch.zeros_like(x)
+def fast_dropout_mask(x: torch.Tensor, p: float) -> tuple[torch.Tensor, float]:
+    """(keep, scale) for dropout of `x`: keep is True with probability 1 - t / 65536, t =
+    round(p * 65536), from 16-bit slices of 64-bit random words; scale = 1 / that probability."""
+    t = min(max(round(p * _SLICES), 0), _SLICES - 1)
     words = torch.empty((x.numel() + 3) // 4, dtype=torch.int64, device=x.device)
     # the full 64-bit range: random_() alone leaves the top bit 0 (measured), biasing one slice in four
     words.random_(-(2**63), 2**63 - 1)
     slices = words.view(torch.int16)[: x.numel()].view(x.shape)  # uniform on [-32768, 32767]
-    keep = slices >= t - _SLICES // 2
-    return torch.where(keep, x, 0) * (_SLICES / (_SLICES - t))
+    return slices >= t - _SLICES // 2, _SLICES / (_SLICES - t)
+
+
+def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Dropout (zero with probability ~p, scale the rest by 1 / (1 - p)) with `fast_dropout_mask`."""
+    if round(p * _SLICES) <= 0:
+        return x
+    if round(p * _SLICES) >= _SLICES:
+        return torch.zeros_like(x)
+    keep, scale = fast_dropout_mask(x, p)
+    return torch.where(keep, x, 0) * scale
 
 
 class FastDropout(nn.Dropout):
@@ -83,14 +93,19 @@ class FastDropoutAttention(nn.MultiheadAttention):
             scores = scores.masked_fill(pad, float("-inf")) if pad.dtype == torch.bool else scores + pad
         if attn_mask is not None:
             scores = scores.masked_fill(attn_mask, float("-inf")) if attn_mask.dtype == torch.bool else scores + attn_mask
-        weights = fast_dropout(torch.softmax(scores, dim=-1), dropout)
-        out = (weights.to(v.dtype) @ v).transpose(1, 2).reshape(b, n_q, e)
-        return self.out_proj(out)
+        weights = torch.softmax(scores, dim=-1)
+        scale = 1.0
+        if round(dropout * _SLICES) > 0:
+            keep, scale = fast_dropout_mask(weights, dropout)
+            weights = torch.where(keep, weights, 0)  # the 1 / (1 - p) goes on the (smaller) product below
+        out = (weights.to(v.dtype) @ v) * scale
+        return self.out_proj(out.transpose(1, 2).reshape(b, n_q, e))
 
 
 def use_fast_training_kernels(model: nn.Module) -> int:
-    """Switch a model's nn.Dropout and nn.MultiheadAttention modules to the fast versions in
-    place (their parameters and state-dict keys stay as they are); returns how many."""
+    """Switch a model's nn.Dropout, nn.MultiheadAttention and DynamicKernelProjector modules to
+    the fast versions in place (their parameters and state-dict keys stay as they are); returns
+    how many."""
     n = 0
     for module in model.modules():
         if type(module) is nn.Dropout:
@@ -98,6 +113,9 @@ def use_fast_training_kernels(model: nn.Module) -> int:
             n += 1
         elif type(module) is nn.MultiheadAttention:
             module.__class__ = FastDropoutAttention
+            n += 1
+        elif isinstance(module, DynamicKernelProjector):
+            module.tap_matmul = True
             n += 1
     return n
 
