@@ -22,6 +22,7 @@ is a measurement (`benchmarks/bench_onnx_int8.py`), not a guarantee.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -89,13 +90,33 @@ def _prepare_export(model, out, suffix: str, what: str):
     return out, model, args, names, outputs
 
 
+@contextlib.contextmanager
+def _projector_taps(model):
+    """Export the projector's per-sample convolution as a matrix product and a shifted sum of its
+    taps (`DynamicKernelProjector.tap_matmul`; equal up to rounding): OpenVINO bf16 ran the
+    grouped-convolution form at 250 / 156 ms and this one at 190 / 105 ms (ETRG-A / ETOG RN50,
+    416 px, 2 threads, the AMX Xeon)."""
+    from .modules.decoder import DynamicKernelProjector
+
+    projectors = [m for m in model.modules() if isinstance(m, DynamicKernelProjector)]
+    before = [p.tap_matmul for p in projectors]
+    for p in projectors:
+        p.tap_matmul = True
+    try:
+        yield
+    finally:
+        for p, b in zip(projectors, before):
+            p.tap_matmul = b
+
+
 def export_onnx(model, out: str | Path, opset: int = 18) -> Path:
     """Write `model` (eval mode, float32) as an ONNX file; returns its path."""
     out, model, args, names, outputs = _prepare_export(model, out, ".onnx", "an ONNX file")
     tmp = out.with_name(f".{out.name}.tmp")
     try:
-        program = torch.onnx.export(_Outputs(model).eval(), args, input_names=names, output_names=outputs, dynamo=True,
-                                    opset_version=opset, verbose=False)
+        with _projector_taps(model):
+            program = torch.onnx.export(_Outputs(model).eval(), args, input_names=names, output_names=outputs,
+                                        dynamo=True, opset_version=opset, verbose=False)
         program.model.metadata_props[METADATA_KEY] = json.dumps(_meta(model, names, outputs), default=str)
         program.save(str(tmp))
         tmp.replace(out)
