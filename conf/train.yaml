@@ -23,6 +23,7 @@ test_after_training: true
 print_summary: true
 channels_last: false   # convert the model and inputs to channels-last (faster convolutions)
 # Cheaper training kernels (README "Speed and memory"): dropout masks from 16-bit random slices, attention
-# dropout without PyTorch's slow CPU path, the frozen CLIP stored in bf16 under bf16 training. Same model
-# and distributions, not bit-identical to false (the README's quickstart figures were measured with false).
+# dropout without PyTorch's slow CPU path, the projector's convolution as a matrix product, the frozen CLIP
+# stored in bf16 under bf16 training. Same model and distributions, not bit-identical to false (the
+# README's quickstart figures were measured with false).
 fast_training: false

@@ -13,7 +13,7 @@ whenever dropout is on (its fused kernels do not do dropout on CPU). So, while t
   mode, or without dropout, it is nn.MultiheadAttention's own forward;
 - `DynamicKernelProjector` computes its per-sample convolution as a batched matrix product and a
   shifted sum of the kernel's taps (`tap_matmul`): the grouped convolution copied the whole H/4
-  feature tensor twice (ETRG-A: 5 x 256 channels at 104 x 104; a seventh of a training step);
+  feature tensor twice (ETRG-A: 5 x 256 channels at 104 x 104; a step went from 7.6 to 6.4 s);
 - the frozen CLIP is stored in bf16 when training in bf16 (`freeze_in_bf16`), instead of being
   cast again by autocast at every use (its fp32 copy was also the bulk of the frozen memory).
 
