@@ -46,9 +46,10 @@ def fast_dropout_mask(x: torch.Tensor, p: float) -> tuple[torch.Tensor, float]:
 
 def fast_dropout(x: torch.Tensor, p: float) -> torch.Tensor:
     """Dropout (zero with probability ~p, scale the rest by 1 / (1 - p)) with `fast_dropout_mask`."""
-    if round(p * _SLICES) <= 0:
+    t = round(p * _SLICES)
+    if t <= 0:
         return x
-    if round(p * _SLICES) >= _SLICES:
+    if t >= _SLICES:
         return torch.zeros_like(x)
     keep, scale = fast_dropout_mask(x, p)
     return torch.where(keep, x, 0) * scale
