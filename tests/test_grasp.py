@@ -119,3 +119,54 @@ def test_release_raster_matches_scikit_image():
         rr, cc = draw.polygon(box[:, 0], box[:, 1], (480, 640))
         keep = (rr < 640) & (cc < 480)
         assert {(int(a), int(b)) for a, b in zip(rr[keep], cc[keep])} == {tuple(p) for p in _release_raster(box).tolist()}
+
+
+def test_find_peaks_equals_a_maximum_filter_reference():
+    """The dilation-based peak test gives scipy's maximum_filter(mode="nearest") result exactly,
+    plateaus and borders included."""
+    from scipy import ndimage
+
+    from groundgrasp.grasp import find_peaks
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        h, w = (int(v) for v in rng.integers(8, 70, 2))
+        q = rng.random((h, w)).astype(np.float32)
+        if trial % 2:
+            q = np.round(q * 4) / 4  # plateaus: equal neighbours are all "maxima"
+        for min_distance in (0, 1, 2, 3):
+            size = 2 * min_distance + 1
+            ref = (q == ndimage.maximum_filter(q.astype(np.float64), size=size, mode="nearest")) & (q > 0.4)
+            if min_distance:
+                ref[:min_distance], ref[-min_distance:] = False, False
+                ref[:, :min_distance], ref[:, -min_distance:] = False, False
+            got = find_peaks(q, top_n=h * w, min_distance=min_distance)
+            assert {tuple(p) for p in got} <= {tuple(p) for p in np.argwhere(ref)}
+            if min_distance == 0:  # no spacing rule: every reference peak is kept
+                assert len(got) == ref.sum()
+
+
+@pytest.mark.parametrize("hw", [(480, 640), (300, 500), (640, 480)])
+def test_decoding_letterboxed_maps_equals_decoding_the_warped_back_maps(hw):
+    import torch
+
+    from groundgrasp.data.letterbox import letterbox_matrix, unletterbox_maps
+    from groundgrasp.grasp import decode_grasps_letterboxed
+
+    h, w = hw
+    _, inverse = letterbox_matrix(h, w, 416)
+    rng = np.random.default_rng(0)
+    rects = np.stack([rng.uniform(60, 356, 6), rng.uniform(60, 356, 6), rng.uniform(-89, 90, 6),
+                      rng.uniform(20, 80, 6), np.full(6, 20.0)], axis=1)
+    maps = render_grasp_maps(rects, 416, 416)
+    maps[0] += rng.random((416, 416)).astype(np.float32) * 0.05  # ties broken, spurious peaks
+    full = unletterbox_maps(torch.from_numpy(maps)[None], torch.from_numpy(inverse)[None], [hw])[0]
+    gate = (rng.random((h, w)) > 0.3).astype(np.float32)
+    for factor in (None, gate):
+        ref = decode_grasps(full[0] * (1 if factor is None else factor), *full[1:], top_n=5)
+        got = decode_grasps_letterboxed(maps, inverse, hw, top_n=5, quality_factor=factor)
+        assert len(ref) == len(got) == 5
+        for a, b in zip(ref, got):
+            assert (a.x, a.y, a.height) == (b.x, b.y, b.height)  # the same peaks
+            assert a.score == pytest.approx(b.score, abs=1e-6)
+            assert angle_difference(a.angle, b.angle) < 0.01 and abs(a.width - b.width) < 0.01

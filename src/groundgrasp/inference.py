@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from .data.letterbox import letterbox_image, unletterbox_maps
-from .grasp import GraspRectangle, decode_grasps
+from .grasp import GraspRectangle, decode_grasps_letterboxed
 
 
 class InputError(ValueError):
@@ -323,11 +323,12 @@ class Predictor:
         n, (h, w) = len(sentences), hw
         inv = torch.from_numpy(inverse)[None].expand(n, -1, -1)
         maps = torch.sigmoid(out.logits.float())  # mask; ETRG-B: its R affordance maps (no mask)
-        if task == "rgs":
-            maps = torch.cat([maps, out.grasp.float()], dim=1)
         back = unletterbox_maps(maps, inv, [(h, w)] * n)
+        # the grasp maps are not returned, only their decoded grasps: decoding them from the
+        # letterboxed maps skips 3 of their 4 full-frame warps
+        grasp_maps = out.grasp.detach().float().cpu().numpy() if task == "rgs" else [None] * n
         results = []
-        for s, m in zip(sentences, back):
+        for s, m, g in zip(sentences, back, grasp_maps):
             m = m.astype(np.float32)
             if task == "rga":
                 n_rot = m.shape[0]
@@ -336,7 +337,7 @@ class Predictor:
             else:
                 pred = Prediction(s, task, m[0], self.threshold)
                 if task == "rgs":
-                    pred.grasps = decode_grasps(*m[1:5], top_n=self.top_k)
+                    pred.grasps = decode_grasps_letterboxed(g, inverse, (h, w), top_n=self.top_k)
             results.append(pred)
         return results
 

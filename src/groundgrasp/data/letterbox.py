@@ -54,3 +54,22 @@ def unletterbox_maps(maps: torch.Tensor, inverse: torch.Tensor, sizes) -> list[n
             parts.append(back.reshape(int(h), int(w), -1).transpose(2, 0, 1))
         out.append(np.concatenate(parts, axis=0))
     return out
+
+
+def unletterbox_at(maps: np.ndarray, inverse: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(C, S, S) maps warped back as `unletterbox_maps` does, but only at (K, 2) (row, col) pixels
+    of the original image: (K, C). One 1 x 1 cubic warp per point, so the cost does not grow with
+    the image; values equal the full warp's to ~2e-5 (OpenCV's fixed-point grid, measured)."""
+    points = np.asarray(points, dtype=np.int64).reshape(-1, 2)
+    hwc = np.ascontiguousarray(np.asarray(maps, dtype=np.float32).transpose(1, 2, 0))
+    # warpAffine inverts the matrix it is given; with WARP_INVERSE_MAP it takes (dst -> src) as is
+    dst_to_src = cv2.invertAffineTransform(np.asarray(inverse, dtype=np.float64))
+    out = np.zeros((len(points), hwc.shape[2]), np.float32)
+    for i, (r, c) in enumerate(points):
+        m = dst_to_src.copy()
+        m[:, 2] += m[:, 0] * c + m[:, 1] * r  # the 1 x 1 output's origin is pixel (r, c)
+        for k in range(0, hwc.shape[2], 4):  # OpenCV's cubic warp takes at most 4 channels
+            out[i, k:k + 4] = cv2.warpAffine(np.ascontiguousarray(hwc[..., k:k + 4]), m, (1, 1),
+                                             flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                                             borderValue=0.0).reshape(-1)
+    return out

@@ -14,7 +14,7 @@ from .. import __version__
 from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity
 from ..data.letterbox import unletterbox_maps  # noqa: F401  (re-exported: its old home)
 from ..factory import model_from_config
-from ..grasp import decode_grasps
+from ..grasp import decode_grasps, decode_grasps_letterboxed
 from ..metrics import JacquardIndex, ReferringSegmentationMetrics
 from ..models.base import BACKBONE_PREFIX
 from .schedules import build_scheduler
@@ -157,11 +157,12 @@ class GroundingTask(L.LightningModule):
     def predicted_grasps(self, batch, out, top_n: int) -> list[list]:
         """Each sample's best `top_n` grasps, decoded in its original pixels (where the rectangles
         are annotated), as GraspRectangle lists, best first."""
-        sizes = [m.shape for m in batch["orig_mask"]]
-        maps = unletterbox_maps(out.grasp, batch["inverse_affine"], sizes)
-        if self.metrics_cfg.get("grasps_within_gt_mask"):  # a diagnostic: grounding given
-            maps = [np.concatenate([m[:1] * gt.cpu().numpy()[None], m[1:]]) for m, gt in zip(maps, batch["orig_mask"])]
-        return [self.decode(m, top_n) for m in maps]
+        within_gt = self.metrics_cfg.get("grasps_within_gt_mask")  # a diagnostic: grounding given
+        out_grasp = out.grasp.detach().float().cpu().numpy()
+        inverses = batch["inverse_affine"].cpu().numpy()
+        return [decode_grasps_letterboxed(g, inv, tuple(gt.shape), top_n=top_n,
+                                          quality_factor=gt.cpu().numpy() if within_gt else None, **self.decode_cfg)
+                for g, inv, gt in zip(out_grasp, inverses, batch["orig_mask"])]
 
     def validation_step(self, batch, batch_idx):
         return self._eval_step(batch, self.val_metrics, "val")
