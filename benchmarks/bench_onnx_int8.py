@@ -35,6 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_onnx import example, p50, random_feeds  # noqa: E402
 from machine import cpu_flags, cpu_model  # noqa: E402
 
+from groundgrasp.onnx_export import CALIBRATION_METHODS, SCOPE_CHOICES  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -81,6 +83,7 @@ def agreement(a) -> dict:
     dm.setup("fit")
     dm.setup("test")
     row: dict = {"ckpt": str(a.ckpt), "overrides": a.overrides, "calibration_frames": a.calibration_frames,
+                 "scope": a.scope, "calibration_method": a.calibration_method,
                  "calibration_split": dm.val_split}
     with tempfile.TemporaryDirectory() as tmp:
         fp32_path = export_onnx(model, Path(tmp) / "model.onnx")
@@ -90,7 +93,8 @@ def agreement(a) -> dict:
             if len(feeds) >= a.calibration_frames:
                 break
         t = time.perf_counter()
-        int8_path = quantize_onnx(fp32_path, Path(tmp) / "model.int8.onnx", feeds[: a.calibration_frames])
+        int8_path = quantize_onnx(fp32_path, Path(tmp) / "model.int8.onnx", feeds[: a.calibration_frames],
+                                  scopes=SCOPE_CHOICES[a.scope], calibration=a.calibration_method)
         row["quantize_s"] = time.perf_counter() - t
         row["onnx_mib"] = {"fp32": fp32_path.stat().st_size / 2**20, "int8": int8_path.stat().st_size / 2**20}
         runs = {"torch_fp32": model, "onnx_fp32": _Exported(load_onnx(fp32_path, a.threads), model.task),
@@ -171,6 +175,9 @@ def main() -> None:
     ap.add_argument("--ckpt", type=Path, help="a trained checkpoint for the agreement part (skipped without)")
     ap.add_argument("--overrides", default="experiment=quickstart_rgs", help="the Hydra overrides its data needs")
     ap.add_argument("--calibration-frames", type=int, default=32)
+    ap.add_argument("--scope", choices=sorted(SCOPE_CHOICES), default="encoders",
+                    help="which modules' Conv / MatMul / Gemm go int8 (quantize_onnx's scopes)")
+    ap.add_argument("--calibration-method", choices=CALIBRATION_METHODS, default="minmax")
     ap.add_argument("--speed-targets", default="etrg,etog", help="'' to skip the speed part")
     ap.add_argument("--backbone", default="r50")
     ap.add_argument("--size", type=int, default=416)

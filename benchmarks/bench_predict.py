@@ -99,6 +99,15 @@ def worker_ours(args) -> dict:
             t0 = time.perf_counter()
             preds = predictor(rgb, text, d)
             full.append(time.perf_counter() - t0)
+        pre, post = [], []  # what predict() adds around the forward: letterbox + tokenise, warp back + decode
+        raw = predictor.run(batch) if n == 1 else None
+        for _ in range(args.calls if n == 1 else 0):
+            t0 = time.perf_counter()
+            prepared = predictor.prepare(rgb, text, d)
+            pre.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            predictor._predictions(raw, *prepared[1:])
+            post.append(time.perf_counter() - t0)
         if n > 1:
             preds = predictor(rgb, text, d)
         ref = reference(rgb, text, d)
@@ -107,6 +116,7 @@ def worker_ours(args) -> dict:
         out[f"batch{n}"] = {
             "forward_p50_ms": _pct(fwd, 50), "forward_p90_ms": _pct(fwd, 90),
             "predict_p50_ms": _pct(full, 50) if full else None, "predict_p90_ms": _pct(full, 90) if full else None,
+            "prepare_p50_ms": _pct(pre, 50) if pre else None, "postprocess_p50_ms": _pct(post, 50) if post else None,
             "first_call_s": first_call, "max_abs_prob_diff_vs_fp32": diff, "forward_ms": [x * 1000 for x in fwd],
         }
     return out
@@ -232,7 +242,8 @@ def main() -> None:
         os.unlink(path)
         results.append(r)
         b1 = r["batch1"]
-        extra = f", predict p50 {b1['predict_p50_ms']:.0f} ms, diff {b1['max_abs_prob_diff_vs_fp32']:.2e}" if impl == "ours" else ""
+        extra = (f", predict p50 {b1['predict_p50_ms']:.0f} ms (prepare {b1['prepare_p50_ms']:.1f}, post-process "
+                 f"{b1['postprocess_p50_ms']:.1f}), diff {b1['max_abs_prob_diff_vs_fp32']:.2e}") if impl == "ours" else ""
         b8 = f"; 8 sentences p50 {r['batch8']['forward_p50_ms']:.0f} ms" if "batch8" in r else ""
         print(f"{impl:7s} {target} {mode:16s} batch1 p50 {b1['forward_p50_ms']:.0f} / p90 {b1['forward_p90_ms']:.0f} ms"
               f"{extra}{b8}", flush=True)

@@ -176,8 +176,21 @@ def test_quantize_onnx_writes_an_int8_graph_calibrated_on_the_users_frames(expor
     a, b = Predictor(load_onnx(path))(rgb, "the red mug", depth=depth), Predictor(int8)(rgb, "the red mug", depth=depth)
     assert a.probability.shape == b.probability.shape
     assert np.corrcoef(a.probability.ravel(), b.probability.ravel())[0, 1] > 0.9  # near fp32, not equal
+    # one encoder alone, ranges from percentiles (the command line's --scope depth --calibration-method percentile)
+    run = subprocess.run([sys.executable, "-m", "groundgrasp.hub", "quantize-onnx", str(path), str(tmp / "depth.int8.onnx"),
+                          "--calibration", str(tmp / "frames.jsonl"), "--scope", "depth", "--calibration-method",
+                          "percentile"], env=ENV, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    depth_only = load_onnx(tmp / "depth.int8.onnx")
+    assert depth_only.quantization["scopes"] == ["model.depth_encoder"]
+    assert depth_only.quantization["calibration"] == "percentile"
+    graph = onnx.load(str(tmp / "depth.int8.onnx")).graph
+    int8_names = [t.name for t in graph.initializer if t.data_type == onnx.TensorProto.INT8]
+    assert int8_names and all(name.startswith("model.depth_encoder") for name in int8_names)
     with pytest.raises(OnnxExportError, match="already quantised"):
         quantize_onnx(out, tmp / "twice.onnx", [])
+    with pytest.raises(OnnxExportError, match=r"calibration must be one of minmax, percentile, entropy, got 'kl'"):
+        quantize_onnx(path, tmp / "bad.onnx", [], calibration="kl")
     with pytest.raises(OnnxExportError, match=r"calibration feed 0 has inputs"):
         quantize_onnx(path, tmp / "bad.onnx", [{"image": np.zeros((1, 3, 64, 64), np.float32)}])
     (tmp / "broken.jsonl").write_text('{"image": "cal0.png", "text": "a"}\nnot json\n')

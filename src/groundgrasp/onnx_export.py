@@ -133,6 +133,9 @@ def export_onnx(model, out: str | Path, opset: int = 18) -> Path:
 # Conv/MatMul/Gemm; the depth branch alone 0.9999.
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 QUANTIZED_SCOPES = ("model.backbone.clip.visual", "model.depth_encoder")
+# the named choices of `quantize-onnx --scope` (None: every Conv / MatMul / Gemm)
+SCOPE_CHOICES = {"encoders": QUANTIZED_SCOPES, "visual": ("model.backbone.clip.visual",),
+                 "depth": ("model.depth_encoder",), "all": None}
 
 
 def _scopes(node) -> list[str]:
@@ -185,12 +188,16 @@ def read_calibration_list(path: str | Path) -> list[dict[str, Any]]:
     return frames
 
 
+CALIBRATION_METHODS = ("minmax", "percentile", "entropy")  # ONNX Runtime's CalibrationMethod
+
+
 def quantize_onnx(src: str | Path, out: str | Path, feeds: list[dict[str, np.ndarray]],
-                  scopes: tuple[str, ...] | None = QUANTIZED_SCOPES) -> Path:
+                  scopes: tuple[str, ...] | None = QUANTIZED_SCOPES, calibration: str = "minmax") -> Path:
     """Write the int8 (QDQ) version of the fp32 groundgrasp ONNX file `src`, its activation
-    ranges calibrated (min-max) on `feeds` (e.g. `calibration_feeds`); returns its path.
-    `scopes`: the module paths whose Conv / MatMul / Gemm go int8 (None: all of them). The
-    metadata is kept, with a "quantization" record added.
+    ranges calibrated (by default min-max) on `feeds` (e.g. `calibration_feeds`); returns its path.
+    `scopes`: the module paths whose Conv / MatMul / Gemm go int8 (None: all of them).
+    `calibration`: how activation ranges are set from the feeds: "minmax", "percentile" (the
+    99.999th percentile of |x|) or "entropy". The metadata is kept, with a "quantization" record added.
 
     Weights are int8 per channel with 7 bits of range (`reduce_range`): x86 CPUs without VNNI
     compute uint8 x int8 products with an instruction that saturates on full-range weights (ONNX
@@ -200,10 +207,14 @@ def quantize_onnx(src: str | Path, out: str | Path, feeds: list[dict[str, np.nda
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
+        CalibrationMethod,
         QuantFormat,
         QuantType,
         quantize_static,
     )
+
+    if calibration not in CALIBRATION_METHODS:
+        raise OnnxExportError(f"calibration must be one of {', '.join(CALIBRATION_METHODS)}, got {calibration!r}")
 
     src_model = OnnxModel(src)  # refuses a missing or foreign file with its reason
     if "quantization" in src_model.meta:
@@ -242,12 +253,14 @@ def quantize_onnx(src: str | Path, out: str | Path, feeds: list[dict[str, np.nda
         logging.getLogger().setLevel(logging.ERROR)  # its advice to pre-process, one line per call
         quantize_static(str(src_model.path), str(tmp), _Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         reduce_range=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
-                        op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=exclude)
+                        op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=exclude,
+                        calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+                                          "entropy": CalibrationMethod.Entropy}[calibration])
         proto = onnx.load(str(tmp))
         meta = {**src_model.meta, "quantization": {
             "format": "int8 QDQ (ONNX Runtime static quantisation; weights per channel, 7-bit range)",
             "ops": list(QUANTIZED_OPS), "scopes": None if scopes is None else list(scopes),
-            "quantized_nodes": len(candidates) - len(exclude), "calibration": "min-max", "calibration_frames": len(feeds)}}
+            "quantized_nodes": len(candidates) - len(exclude), "calibration": calibration, "calibration_frames": len(feeds)}}
         del proto.metadata_props[:]
         proto.metadata_props.add(key=METADATA_KEY, value=json.dumps(meta, default=str))
         onnx.save(proto, str(tmp))

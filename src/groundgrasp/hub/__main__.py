@@ -52,9 +52,11 @@ def main(argv: list[str] | None = None) -> int:
                     help='a JSON-lines file, one frame per line: {"image": ..., "text": ..., "depth": ...} '
                          "(paths relative to the file); frames like those the model will see")
     qo.add_argument("--frames", type=int, default=32, help="use at most this many of them (default 32)")
-    qo.add_argument("--scope", choices=["encoders", "all"], default="encoders",
-                    help="int8 for the image encoders' Conv/MatMul/Gemm (default; the CLIP image tower and the depth "
-                         "branch) or for every one of them")
+    qo.add_argument("--scope", choices=["encoders", "visual", "depth", "all"], default="encoders",
+                    help="whose Conv/MatMul/Gemm go int8: the image encoders (default; the CLIP image tower and the "
+                         "depth branch), the CLIP image tower or the depth branch alone, or every one of them")
+    qo.add_argument("--calibration-method", choices=["minmax", "percentile", "entropy"], default="minmax",
+                    help="how activation ranges are set from the frames (ONNX Runtime's calibration methods)")
     info = sub.add_parser("info", help="print an artifact's config")
     info.add_argument("artifact")
     push = sub.add_parser("push", help="upload an artifact folder to the Hugging Face hub")
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB, compiled for this CPU, the frozen CLIP included)")
         elif args.command == "quantize-onnx":
             from ..onnx_export import (
-                QUANTIZED_SCOPES,
+                SCOPE_CHOICES,
                 calibration_feeds,
                 load_onnx,
                 quantize_onnx,
@@ -99,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
 
             frames = read_calibration_list(args.calibration)[: args.frames]
             feeds = calibration_feeds(load_onnx(args.model), frames, base=Path(args.calibration).expanduser().parent)
-            out = quantize_onnx(args.model, args.out, feeds, scopes=None if args.scope == "all" else QUANTIZED_SCOPES)
+            out = quantize_onnx(args.model, args.out, feeds, scopes=SCOPE_CHOICES[args.scope],
+                               calibration=args.calibration_method)
             print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB, int8, calibrated on {len(feeds)} frames)")
         elif args.command == "info":
             print(json.dumps(read_artifact_info(args.artifact).raw, indent=2))
