@@ -41,10 +41,12 @@ MODES = {  # name: (bf16, channels_last, compile)
     "bf16_cl": (True, True, False),
     "bf16_cl_compile": (True, True, True),
 }
-# OpenVINO on the exported ONNX file (needs `pip install -e ".[openvino]"`): name -> (int8, precision).
+# OpenVINO on the exported ONNX file (needs `pip install -e ".[openvino]"`): name -> (int8 scope, precision),
+# the scope a `quantize-onnx --scope` choice (None: fp32 graph).
 # int8: the image encoders quantised by `quantize_onnx` (ranges from random frames here: timing
 # does not depend on them; agreement on a trained model is benchmarks/bench_onnx_int8.py's).
-OV_MODES = {"ov_fp32": (False, "fp32"), "ov_bf16": (False, "bf16"), "ov_int8": (True, "fp32"), "ov_int8_bf16": (True, "bf16")}
+OV_MODES = {"ov_fp32": (None, "fp32"), "ov_bf16": (None, "bf16"), "ov_int8": ("encoders", "fp32"),
+            "ov_int8_bf16": ("encoders", "bf16"), "ov_int8_depth": ("depth", "fp32"), "ov_int8_depth_bf16": ("depth", "bf16")}
 CONTEXT = {"etog": 17, "etrg": 20, "etrg_w16": 20}
 TASK = {"etog": "res", "etrg": "rgs", "etrg_w16": "rgs"}
 # etrg_w16: ETRG-A with its depth branch at a quarter width (task.model.depth_width=16, the CPU
@@ -125,7 +127,7 @@ def worker_ours(args) -> dict:
 def openvino_predictor(model, args, folder: Path):
     """(Predictor on OpenVINO, seconds spent on export / quantisation / compile) for `args.mode`."""
     from groundgrasp.inference import Predictor
-    from groundgrasp.onnx_export import export_onnx, load_openvino, quantize_onnx
+    from groundgrasp.onnx_export import SCOPE_CHOICES, export_onnx, load_openvino, quantize_onnx
 
     int8, precision = OV_MODES[args.mode]
     times = {}
@@ -139,7 +141,7 @@ def openvino_predictor(model, args, folder: Path):
         tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
         feeds = random_feeds(args.size, tokens, TASK[args.target] == "rgs")
         t = time.perf_counter()
-        path = quantize_onnx(path, folder / "model.int8.onnx", feeds)
+        path = quantize_onnx(path, folder / "model.int8.onnx", feeds, scopes=SCOPE_CHOICES[int8])
         times["quantize"] = time.perf_counter() - t
     t = time.perf_counter()
     predictor = Predictor(load_openvino(path, threads=args.threads, precision=precision), precision=precision)
