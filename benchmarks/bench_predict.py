@@ -43,8 +43,8 @@ MODES = {  # name: (bf16, channels_last, compile)
 }
 # OpenVINO on the exported ONNX file (needs `pip install -e ".[openvino]"`): name -> (int8 scope, precision),
 # the scope a `quantize-onnx --scope` choice (None: fp32 graph).
-# int8: the image encoders quantised by `quantize_onnx` (ranges from random frames here: timing
-# does not depend on them; agreement on a trained model is benchmarks/bench_onnx_int8.py's).
+# int8: that scope quantised by `quantize_onnx` (ranges from random frames here: timing does not
+# depend on them; agreement on a trained model is benchmarks/bench_onnx_int8.py's).
 OV_MODES = {"ov_fp32": (None, "fp32"), "ov_bf16": (None, "bf16"), "ov_int8": ("encoders", "fp32"),
             "ov_int8_bf16": ("encoders", "bf16"), "ov_int8_depth": ("depth", "fp32"), "ov_int8_depth_bf16": ("depth", "bf16")}
 CONTEXT = {"etog": 17, "etrg": 20, "etrg_w16": 20}

@@ -316,3 +316,16 @@ def test_openvino_compile_cache_is_per_precision_and_rebuilds_a_damaged_entry(ex
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # the rebuilt entry passes its check
         load_openvino(path, 1, "fp32", cache_dir=cache)
+
+
+def test_quantize_command_offers_the_library_choices(capsys):
+    """`quantize-onnx --scope / --calibration-method` list exactly what quantize_onnx accepts."""
+    from groundgrasp.hub.__main__ import main
+    from groundgrasp.onnx_export import CALIBRATION_METHODS, SCOPE_CHOICES
+
+    for flag, valid in (("--scope", SCOPE_CHOICES), ("--calibration-method", CALIBRATION_METHODS)):
+        with pytest.raises(SystemExit):
+            main(["quantize-onnx", "in.onnx", "out.onnx", "--calibration", "frames.jsonl", flag, "bogus"])
+        message = capsys.readouterr().err.split("invalid choice: 'bogus'")[1]
+        offered = [c.strip(" '()\n") for c in message.split("choose from", 1)[1].split(",")]
+        assert offered == list(valid), offered

@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> int:
                     help='a JSON-lines file, one frame per line: {"image": ..., "text": ..., "depth": ...} '
                          "(paths relative to the file); frames like those the model will see")
     qo.add_argument("--frames", type=int, default=32, help="use at most this many of them (default 32)")
+    # the choices of onnx_export.SCOPE_CHOICES / CALIBRATION_METHODS, written out so that parsing the
+    # command line does not import torch (a test keeps them equal)
     qo.add_argument("--scope", choices=["encoders", "visual", "depth", "all"], default="encoders",
                     help="whose Conv/MatMul/Gemm go int8: the image encoders (default; the CLIP image tower and the "
                          "depth branch), the CLIP image tower or the depth branch alone, or every one of them")
