@@ -1,5 +1,5 @@
 checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: groundgrasp.training.checkpointing.BestAndLastCheckpoint  # last.ckpt after every epoch (Lightning 2.6 only with a new best)
   dirpath: ${paths.output_dir}/checkpoints
   filename: "best-epoch{epoch:03d}"
   auto_insert_metric_name: false
