@@ -37,6 +37,10 @@ MODES = {  # name: (autocast bf16, channels_last, torch.compile)
     "bf16_cl": (True, True, False),
     "bf16_cl_compile": (True, True, True),
     "bf16_cl_fast": (True, True, False),  # ours with fast_training=true (cheaper dropout, CLIP stored in bf16)
+    # fast_training's kernels in fp32 (cheaper dropout, plain-softmax attention, the projector's tap
+    # form; the CLIP stays fp32): the best a CPU without bf16 arithmetic can take (AVX2 only)
+    "fp32_fast": (False, False, False),
+    "fp32_cl_fast": (False, True, False),
 }
 
 

@@ -1,14 +1,18 @@
 """How fast could a forward be on this CPU? A lower bound from arithmetic alone: the multiply-adds
 of one forward (torch.utils.flop_counter, by module) divided by the rate this machine sustains on
 a large fp32 matrix product with the same threads. A latency target below the bound cannot be met
-in fp32 here, whatever the runtime.
+in fp32 here, whatever the runtime. With --train-batch, also one training step's (forward and
+backward at that batch, the CLIP frozen as it trains: input gradients through it, weight
+gradients for the adapter, depth branch and decoder only).
 
     python benchmarks/compute_bound.py --out benchmarks/results/compute_bound.json
+    python benchmarks/compute_bound.py --train-batch 4 --out benchmarks/results/compute_bound_train.json
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -56,6 +60,38 @@ def forward_macs(target: str, backbone: str, size: int) -> dict[str, float]:
     return {"total": counter.get_total_flops() / 2, **dict(sorted(per_module.items(), key=lambda kv: -kv[1]))}
 
 
+def _tensors(x) -> list[torch.Tensor]:
+    if torch.is_tensor(x):
+        return [x]
+    if dataclasses.is_dataclass(x):  # the models' outputs
+        x = [getattr(x, f.name) for f in dataclasses.fields(x)]
+    elif isinstance(x, dict):
+        x = list(x.values())
+    return [t for v in x for t in _tensors(v)] if isinstance(x, (list, tuple)) else []
+
+
+def train_step_macs(target: str, backbone: str, size: int, batch: int) -> dict[str, float]:
+    """Multiply-adds of one training step's forward and backward (no optimiser: its cost is
+    per parameter, not per multiply-add), the model in train mode with its frozen CLIP."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from groundgrasp import create_model
+
+    task, context, kwargs = TARGETS[target]
+    torch.manual_seed(0)
+    model = create_model(task, backbone, image_size=size, **kwargs).train()
+    image, tokens = torch.randn(batch, 3, size, size), torch.zeros(batch, context, dtype=torch.long)
+    tokens[:, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
+    depth = torch.rand(batch, 1, size, size) if task == "rgs" else None
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    with FlopCounterMode(display=False) as counter:
+        out = model(image, tokens, depth)
+        forward = counter.get_total_flops() / 2
+        sum(t.float().mean() for t in _tensors(out) if t.is_floating_point()).backward()
+    total = counter.get_total_flops() / 2
+    return {"total": total, "forward": forward, "backward": total - forward, "trainable_parameters": trainable}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--targets", default="etrg,etog")
@@ -64,6 +100,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--gemm-size", type=int, default=2048)
     ap.add_argument("--calls", type=int, default=10)
+    ap.add_argument("--train-batch", type=int, default=0, help="also count one training step at this batch (0: no)")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     warnings.filterwarnings("ignore")
@@ -77,6 +114,12 @@ def main() -> None:
         report["targets"][target] = {"backbone": a.backbone, "size": a.size,
                                      "gmac": {k: round(v / 1e9, 2) for k, v in macs.items()},
                                      "fp32_bound_ms": 1e3 * macs["total"] / rate}
+        if a.train_batch:
+            step = train_step_macs(target, a.backbone, a.size, a.train_batch)
+            report["targets"][target]["train_step"] = {
+                "batch": a.train_batch, "trainable_parameters": step["trainable_parameters"],
+                "gmac": {k: round(step[k] / 1e9, 2) for k in ("total", "forward", "backward")},
+                "fp32_bound_s": step["total"] / rate}
         print(target, json.dumps(report["targets"][target]), flush=True)
     print(f"fp32 GEMM: {rate / 1e9:.1f} GMAC/s")
     if a.out:
