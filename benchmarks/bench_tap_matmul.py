@@ -9,7 +9,6 @@ calls (A B B A ...) so drift hits both; p50 of each.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -20,17 +19,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_predict import CONTEXT, MODEL_KWARGS, TASK, _inputs  # noqa: E402
+from compute_bound import output_tensors  # noqa: E402
 from machine import cpu_flags, cpu_model  # noqa: E402
-
-
-def _tensors(x) -> list[torch.Tensor]:
-    if torch.is_tensor(x):
-        return [x]
-    if dataclasses.is_dataclass(x):
-        x = [getattr(x, f.name) for f in dataclasses.fields(x)]
-    elif isinstance(x, dict):
-        x = list(x.values())
-    return [t for v in x for t in _tensors(v)] if isinstance(x, (list, tuple)) else []
 
 
 def measure(target: str, calls: int) -> dict:
@@ -52,7 +42,7 @@ def measure(target: str, calls: int) -> dict:
     outs = {}
     for on in (False, True):
         use_taps(on)
-        outs[on] = _tensors(predictor.run(batch))
+        outs[on] = output_tensors(predictor.run(batch))
     diff = max(float((a.float() - b.float()).abs().max()) for a, b in zip(outs[False], outs[True]))
     times = {False: [], True: []}
     for on in (False, True, False, True):  # warm-up

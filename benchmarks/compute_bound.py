@@ -60,14 +60,14 @@ def forward_macs(target: str, backbone: str, size: int) -> dict[str, float]:
     return {"total": counter.get_total_flops() / 2, **dict(sorted(per_module.items(), key=lambda kv: -kv[1]))}
 
 
-def _tensors(x) -> list[torch.Tensor]:
+def output_tensors(x) -> list[torch.Tensor]:
     if torch.is_tensor(x):
         return [x]
     if dataclasses.is_dataclass(x):  # the models' outputs
         x = [getattr(x, f.name) for f in dataclasses.fields(x)]
     elif isinstance(x, dict):
         x = list(x.values())
-    return [t for v in x for t in _tensors(v)] if isinstance(x, (list, tuple)) else []
+    return [t for v in x for t in output_tensors(v)] if isinstance(x, (list, tuple)) else []
 
 
 def train_step_macs(target: str, backbone: str, size: int, batch: int) -> dict[str, float]:
@@ -87,7 +87,7 @@ def train_step_macs(target: str, backbone: str, size: int, batch: int) -> dict[s
     with FlopCounterMode(display=False) as counter:
         out = model(image, tokens, depth)
         forward = counter.get_total_flops() / 2
-        sum(t.float().mean() for t in _tensors(out) if t.is_floating_point()).backward()
+        sum(t.float().mean() for t in output_tensors(out) if t.is_floating_point()).backward()
     total = counter.get_total_flops() / 2
     return {"total": total, "forward": forward, "backward": total - forward, "trainable_parameters": trainable}
 
