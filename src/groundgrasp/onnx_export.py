@@ -188,7 +188,8 @@ def read_calibration_list(path: str | Path) -> list[dict[str, Any]]:
     return frames
 
 
-CALIBRATION_METHODS = ("minmax", "percentile", "entropy")  # ONNX Runtime's CalibrationMethod
+# the names quantize_onnx takes -> ONNX Runtime's CalibrationMethod members (named: its import is lazy)
+CALIBRATION_METHODS = {"minmax": "MinMax", "percentile": "Percentile", "entropy": "Entropy"}
 
 
 def quantize_onnx(src: str | Path, out: str | Path, feeds: list[dict[str, np.ndarray]],
@@ -254,8 +255,7 @@ def quantize_onnx(src: str | Path, out: str | Path, feeds: list[dict[str, np.nda
         quantize_static(str(src_model.path), str(tmp), _Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
                         reduce_range=True, weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8,
                         op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_exclude=exclude,
-                        calibrate_method={"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
-                                          "entropy": CalibrationMethod.Entropy}[calibration])
+                        calibrate_method=getattr(CalibrationMethod, CALIBRATION_METHODS[calibration]))
         proto = onnx.load(str(tmp))
         meta = {**src_model.meta, "quantization": {
             "format": "int8 QDQ (ONNX Runtime static quantisation; weights per channel, 7-bit range)",
