@@ -40,20 +40,26 @@ def gemm_rate(n: int, calls: int) -> float:
     return n ** 3 / sorted(times)[len(times) // 2]
 
 
-def forward_macs(target: str, backbone: str, size: int) -> dict[str, float]:
-    """Multiply-adds of one batch-1 forward, in total and per top-level module."""
-    from torch.utils.flop_counter import FlopCounterMode
-
+def model_and_inputs(target: str, backbone: str, size: int, batch: int):
+    """A random-weight model of `target` (seed 0) and one batch of inputs for it."""
     from groundgrasp import create_model
 
     task, context, kwargs = TARGETS[target]
     torch.manual_seed(0)
-    model = create_model(task, backbone, image_size=size, **kwargs).eval()
-    image, tokens = torch.randn(1, 3, size, size), torch.zeros(1, context, dtype=torch.long)
-    tokens[0, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
-    depth = torch.rand(1, 1, size, size) if task == "rgs" else None
+    model = create_model(task, backbone, image_size=size, **kwargs)
+    image, tokens = torch.randn(batch, 3, size, size), torch.zeros(batch, context, dtype=torch.long)
+    tokens[:, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
+    depth = torch.rand(batch, 1, size, size) if task == "rgs" else None
+    return model, (image, tokens, depth)
+
+
+def forward_macs(target: str, backbone: str, size: int) -> dict[str, float]:
+    """Multiply-adds of one batch-1 forward, in total and per top-level module."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model, inputs = model_and_inputs(target, backbone, size, 1)
     with torch.no_grad(), FlopCounterMode(display=False, depth=2) as counter:
-        model(image, tokens, depth)
+        model.eval()(*inputs)
     counts = counter.get_flop_counts()
     name = type(model).__name__
     per_module = {k.removeprefix(name + "."): sum(v.values()) / 2 for k, v in counts.items() if k.count(".") == 1}
@@ -75,17 +81,10 @@ def train_step_macs(target: str, backbone: str, size: int, batch: int) -> dict[s
     per parameter, not per multiply-add), the model in train mode with its frozen CLIP."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from groundgrasp import create_model
-
-    task, context, kwargs = TARGETS[target]
-    torch.manual_seed(0)
-    model = create_model(task, backbone, image_size=size, **kwargs).train()
-    image, tokens = torch.randn(batch, 3, size, size), torch.zeros(batch, context, dtype=torch.long)
-    tokens[:, :5] = torch.tensor([49406, 518, 736, 3814, 49407])
-    depth = torch.rand(batch, 1, size, size) if task == "rgs" else None
+    model, inputs = model_and_inputs(target, backbone, size, batch)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     with FlopCounterMode(display=False) as counter:
-        out = model(image, tokens, depth)
+        out = model.train()(*inputs)
         forward = counter.get_total_flops() / 2
         sum(t.float().mean() for t in output_tensors(out) if t.is_floating_point()).backward()
     total = counter.get_total_flops() / 2
