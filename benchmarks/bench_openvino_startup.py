@@ -108,6 +108,17 @@ def aoti_rows(a) -> list[dict]:
     return rows
 
 
+def write_report(a, benchmark: str, rows: list[dict]) -> None:
+    """The JSON written to --out: what ran, on which CPU (model and flags), and every process's row."""
+    report = {"benchmark": benchmark,
+              "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count(), "threads": a.threads},
+              "command": "python benchmarks/bench_openvino_startup.py " + " ".join(sys.argv[1:]),
+              "when": time.strftime("%Y-%m-%d"), "processes": rows}
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(report, indent=2) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--precision", default="bf16")
@@ -119,13 +130,8 @@ def main() -> None:
     ap.add_argument("--targets", default="etog,etrg", help="with --backend aoti: etog and / or etrg (RN50)")
     a = ap.parse_args()
     if a.backend == "aoti":
-        report = {"benchmark": f"restarted-process start-up, AOTInductor package against plain PyTorch (fp32), RN50, {a.size} px",
-                  "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count(), "threads": a.threads},
-                  "command": "python benchmarks/bench_openvino_startup.py " + " ".join(sys.argv[1:]),
-                  "when": time.strftime("%Y-%m-%d"), "processes": aoti_rows(a)}
-        if a.out:
-            a.out.parent.mkdir(parents=True, exist_ok=True)
-            a.out.write_text(json.dumps(report, indent=2) + "\n")
+        write_report(a, f"restarted-process start-up, AOTInductor package against plain PyTorch (fp32), RN50, {a.size} px",
+                     aoti_rows(a))
         return
     from groundgrasp import create_model
     from groundgrasp.onnx_export import export_onnx
@@ -139,13 +145,7 @@ def main() -> None:
         for i in range(1 + a.restarts):
             rows.append({"cache": "cold" if i == 0 else "warm",
                          **_child(CHILD, [str(path), str(a.threads), a.precision, str(cache)])})
-    report = {"benchmark": f"restarted-process start-up, OpenVINO {a.precision}, ETRG-A RN50 + depth, {a.size} px",
-              "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cores": os.cpu_count(), "threads": a.threads},
-              "command": "python benchmarks/bench_openvino_startup.py " + " ".join(sys.argv[1:]), "when": time.strftime("%Y-%m-%d"),
-              "processes": rows}
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(report, indent=2) + "\n")
+    write_report(a, f"restarted-process start-up, OpenVINO {a.precision}, ETRG-A RN50 + depth, {a.size} px", rows)
 
 
 if __name__ == "__main__":
