@@ -182,3 +182,20 @@ def test_pretrain_entry_point_composes():
     with pytest.raises(ValueError, match="unknown pretraining option"):
         PretrainConfig.from_dict({"stepz": 3})
     assert (ROOT / "src" / "pretrain.py").is_file()
+
+
+def test_pretrain_bf16_auto_follows_the_cpu(monkeypatch, caplog):
+    from groundgrasp.pretraining import loop
+    from groundgrasp.training import run
+
+    monkeypatch.setattr(run, "cpu_has_bf16", lambda: False)
+    assert loop.resolve_bf16("auto") is False
+    assert loop.resolve_bf16(False) is False
+    with caplog.at_level("WARNING"):
+        assert loop.resolve_bf16(True) is True  # as asked, but said to be emulated
+    assert "emulated" in caplog.text
+    monkeypatch.setattr(run, "cpu_has_bf16", lambda: True)
+    assert loop.resolve_bf16("auto") is True
+    assert PretrainConfig.from_dict({"bf16": "auto"}).bf16 == "auto"
+    with pytest.raises(ValueError, match="pretrain.bf16='yes'"):
+        PretrainConfig.from_dict({"bf16": "yes"})

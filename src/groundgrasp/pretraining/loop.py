@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +58,7 @@ class PretrainConfig:
     grad_clip: float = 1.0
     image_sizes: tuple[int, ...] = (224, 160, 128)  # cycled per step: the downstream quickstarts' sizes
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # scene caption, object description, referring
-    bf16: bool = True
+    bf16: bool | str = True  # bf16 autocast; "auto": only where the CPU computes bf16 (else fp32)
     workers: int = 2
     threads: int = 2
     log_every: int = 50
@@ -72,7 +72,26 @@ class PretrainConfig:
         for k in ("image_sizes", "loss_weights"):
             if k in d:
                 d[k] = tuple(d[k])
+        if "bf16" in d and not isinstance(d["bf16"], bool) and d["bf16"] != "auto":
+            raise ValueError(f"pretrain.bf16={d['bf16']!r}: use true, false or auto")
         return cls(**d)
+
+
+def resolve_bf16(setting: bool | str) -> bool:
+    """`pretrain.bf16`: true / false as given; "auto" is bf16 where the CPU computes it (AVX-512
+    BF16 or AMX) and fp32 elsewhere. bf16 on a CPU without it is emulated and slower than fp32
+    (about 2x per step, README "The mini CLIP"): said, not silently run."""
+    from ..training.run import cpu_has_bf16
+
+    native = cpu_has_bf16()
+    if setting == "auto":
+        print(f"pretrain.bf16=auto: {bool(native)} (CPU bfloat16 arithmetic: {native})", flush=True)
+        return bool(native)
+    if setting is True and native is False:
+        log.warning("pretrain.bf16=true on a CPU without bfloat16 arithmetic (no avx512_bf16 / amx_bf16 flag): "
+                    "bf16 is emulated here and slower than fp32; pretrain.bf16=auto (or false) trains in fp32, "
+                    "with slightly different numbers")
+    return bool(setting)
 
 
 # -- images and features --------------------------------------------------------------------
@@ -262,6 +281,7 @@ def pretrain(cfg: PretrainConfig, out: str | Path, recipe: dict[str, Any] | None
     """Pretrain, check zero-shot, write `out` (safetensors) and its record `out`.json atomically.
     Returns the record (recipe, losses, zero-shot figures, SHA-256)."""
     t0 = time.monotonic()
+    cfg = replace(cfg, bf16=resolve_bf16(cfg.bf16))  # the record holds the precision that ran
     torch.set_num_threads(cfg.threads)
     torch.set_flush_denormal(True)
     spec = get_backbone_spec(cfg.arch)
