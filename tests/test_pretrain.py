@@ -177,7 +177,10 @@ def test_pretrain_entry_point_composes():
     assert c.steps == 3 and c.arch == "mini"
     full = PretrainConfig.from_dict(dict(compose([], config_name="pretrain").pretrain))
     shipped = json.loads(bundled_weight_file("mini").with_suffix(".json").read_text())["recipe"]["config"]
-    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == shipped, \
+    # bf16=auto is the shipped file's bf16=true on a CPU with bf16 arithmetic, where it was made
+    # (1.5 s a step; emulated bf16 takes 12x that), and fp32 elsewhere
+    assert full.bf16 == "auto" and shipped["bf16"] is True
+    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == {**shipped, "bf16": "auto"}, \
         "conf/pretrain/mini.yaml is no longer the shipped file's recipe"
     with pytest.raises(ValueError, match="unknown pretraining option"):
         PretrainConfig.from_dict({"stepz": 3})

@@ -12,7 +12,7 @@ warmup_steps: 100
 grad_clip: 1.0
 image_sizes: [224, 160, 128]   # cycled per step: the sizes the quickstarts run the CLIP at
 loss_weights: [1.0, 1.0, 1.0]  # scene caption, object description, referring expression
-bf16: true                     # the shipped recipe; auto: bf16 only where the CPU computes it natively, else fp32
+bf16: auto                     # bf16 where the CPU computes it (the shipped file: bf16), else fp32: emulated bf16 was 12x slower a step (AVX2)
 workers: 2
 threads: 2
 log_every: 50

@@ -58,7 +58,7 @@ class PretrainConfig:
     grad_clip: float = 1.0
     image_sizes: tuple[int, ...] = (224, 160, 128)  # cycled per step: the downstream quickstarts' sizes
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # scene caption, object description, referring
-    bf16: bool | str = True  # bf16 autocast; "auto": only where the CPU computes bf16 (else fp32)
+    bf16: bool | str = "auto"  # bf16 autocast; "auto": only where the CPU computes bf16 (else fp32)
     workers: int = 2
     threads: int = 2
     log_every: int = 50
