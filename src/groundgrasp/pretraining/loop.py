@@ -79,8 +79,8 @@ class PretrainConfig:
 
 def resolve_bf16(setting: bool | str) -> bool:
     """`pretrain.bf16`: true / false as given; "auto" is bf16 where the CPU computes it (AVX-512
-    BF16 or AMX) and fp32 elsewhere. bf16 on a CPU without it is emulated and slower than fp32
-    (about 2x per step, README "The mini CLIP"): said, not silently run."""
+    BF16 or AMX) and fp32 elsewhere. bf16 on a CPU without it is emulated: 20.6 s a pretraining
+    step against 1.7 s in fp32 on an AVX2-only EPYC (README "The mini CLIP"); said, not silently run."""
     from ..training.run import cpu_has_bf16
 
     native = cpu_has_bf16()
