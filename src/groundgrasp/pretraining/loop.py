@@ -72,9 +72,11 @@ class PretrainConfig:
         for k in ("image_sizes", "loss_weights"):
             if k in d:
                 d[k] = tuple(d[k])
-        if "bf16" in d and not isinstance(d["bf16"], bool) and d["bf16"] != "auto":
-            raise ValueError(f"pretrain.bf16={d['bf16']!r}: use true, false or auto")
         return cls(**d)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.bf16, bool) and self.bf16 != "auto":
+            raise ValueError(f"pretrain.bf16={self.bf16!r}: use true, false or auto")
 
 
 def resolve_bf16(setting: bool | str) -> bool:
