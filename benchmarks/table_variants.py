@@ -32,10 +32,11 @@ VARIANTS = ("paper", "no_fl", "decoder_only", "bridger", "pwam", "full")
 # table -> (experiment, extra overrides, reported (split, metric) pairs, default steps). The
 # defaults are the committed tables' recipes, so the bare command adds seeds to them. fp32 is pinned:
 # `trainer.precision=auto` would run bf16 on a CPU with AMX and fp32 elsewhere, and a table gets its
-# seeds from several machines. ETOG: the quickstart cut to 200 steps (warm-up 20 of them); ETRG-A:
-# w/o depth (the alternatives have no depth stream) at the former quickstart's 450 steps.
+# seeds from several machines. ETOG: the quickstart cut to 200 steps (warm-up 20 of them) at
+# 224 px, its image size when the table was made (160 px since 2026-12-18); ETRG-A: w/o depth
+# (the alternatives have no depth stream) at the former quickstart's 450 steps.
 TABLES = {
-    "etog": ("quickstart", ["trainer.precision=32-true", "task.scheduler.warmup_steps=20"],
+    "etog": ("quickstart", ["trainer.precision=32-true", "task.scheduler.warmup_steps=20", "backbone.image_size=224"],
              [("val", "mIoU"), ("val", "oIoU")], 200),
     "etrga": ("quickstart_rgs", ["task.model.depth=false", "trainer.precision=32-true"],
               [("test", "mIoU"), ("test", "J@1"), ("test", "J@Any")], 450),

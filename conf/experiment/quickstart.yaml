@@ -1,12 +1,12 @@
 # @package _global_
-# ETOG on the bundled synthetic tabletop data, on a 2-core CPU in about 10 minutes:
+# ETOG on the bundled synthetic tabletop data, on a 2-core CPU in under 10 minutes:
 #   python src/train.py experiment=quickstart
 # On the mini CLIP pretrained here (backbone=mini, frozen; backbone.weights=null gives the same
-# architecture with random weights, for contrast) at 224 px, a 64-wide decoder, no dropout
+# architecture with random weights, for contrast) at 160 px, a 64-wide decoder, no dropout
 # (attention dropout doubles a CPU step and a short run does not overfit), bf16 autocast where
 # the CPU has bf16 arithmetic (else fp32: trainer.precision=auto),
 # channels-last, and a fixed number of steps with a cosine schedule over them: the same seed
-# gives the same numbers on any machine.
+# gives the same numbers on every rerun on one machine (other CPUs round differently).
 defaults:
   - override /backbone: mini
   - override /task: res
@@ -14,7 +14,10 @@ defaults:
 
 threads: 2
 backbone:
-  image_size: 224
+  # 160 px, not 224: a step costs 0.27 s instead of 0.47 s (fp32, 2 AVX2 cores), and 1,800 steps
+  # at 160 px reach the val mIoU of 1,000 at 224 (48.6 against 48.5, seed 0) in 564 s against
+  # 699 s (benchmarks/results/quickstart_mini.json, rows etog@fp32_160px_1800 and etog@fp32).
+  image_size: 160
   adapter_dropout: 0.0
 task:
   model:
@@ -32,7 +35,7 @@ data:
   synthetic:
     scenes: 800
 trainer:
-  max_steps: 1000
+  max_steps: 1800
   max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
   precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
