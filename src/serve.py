@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 
 HOW_TO_GET_A_MODEL = (
     "serve needs ckpt=<artifact folder, hub id or .ckpt> (or a list). To make one here: "
-    "`python src/train.py experiment=quickstart` (about 8 minutes on 2 cores), then "
+    "`python src/train.py experiment=quickstart` (about 10 minutes on 2 cores), then "
     "`python -m groundgrasp.hub export logs/res/runs/<run>/checkpoints/last.ckpt artifacts/quickstart` "
     "and `python src/serve.py ckpt=artifacts/quickstart` (a .ckpt can also be served directly)"
 )

@@ -14,9 +14,11 @@ defaults:
 
 threads: 2
 backbone:
-  # 160 px, not 224: a step costs 0.27 s instead of 0.47 s (fp32, 2 AVX2 cores), and 1,800 steps
-  # at 160 px reach the val mIoU of 1,000 at 224 (48.6 against 48.5, seed 0) in 564 s against
-  # 699 s (benchmarks/results/quickstart_mini.json, rows etog@fp32_160px_1800 and etog@fp32).
+  # 160 px, not 224 (the recipe until 2026-12-18): a step costs 0.27 s instead of 0.47 s (fp32,
+  # 2 AVX2 cores; the mask is scored at each image's own size either way), and 1,800 steps at
+  # 160 px reach the val mIoU of 1,000 at 224 (48.0 +- 0.5 against 48.0 +- 0.4, seeds 0-2) in
+  # 530-564 s against 677-719 s (benchmarks/results/quickstart_mini.json, rows
+  # etog@fp32_160px_1800 and etog@fp32).
   image_size: 160
   adapter_dropout: 0.0
 task:
