@@ -60,3 +60,17 @@ def test_refuses_to_extend_a_table_of_another_recipe(tmp_path):
     proc = _cli("etog", "--variants", "paper,lora", "--out", str(path))
     assert proc.returncode != 0 and "unknown variants ['lora']" in proc.stderr
     assert path.read_text() == before  # nothing written
+
+
+def test_committed_tables_are_the_default_recipes():
+    """The bare command adds seeds to the committed tables, so their recipe must be the defaults:
+    the ETOG table pins the 224 px it ran at when the quickstart moved to 160 px."""
+    from importlib import util
+
+    spec = util.spec_from_file_location("table_variants", ROOT / "benchmarks/table_variants.py")
+    tv = util.module_from_spec(spec)
+    spec.loader.exec_module(tv)
+    for table, (experiment, extra, _metrics, steps) in tv.TABLES.items():
+        committed = json.loads((ROOT / f"benchmarks/results/table_{table}_mini.json").read_text())
+        assert (committed["experiment"], committed["extra"], committed["steps"]) == (experiment, extra, steps), table
+    assert "backbone.image_size=224" in tv.TABLES["etog"][1]
