@@ -13,3 +13,7 @@ lr_monitor:
 pictures:
   _target_: groundgrasp.visualise.ValidationPictures
   samples: ${task.visualise.samples}
+pace:
+  _target_: groundgrasp.training.pace.PaceReport  # prints, a few steps in, how long the remaining steps will take here
+  skip: 5
+  steps: 20
