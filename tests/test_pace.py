@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import compose
 
-from groundgrasp.training.pace import PaceReport, format_duration
+from groundgrasp.training.pace import PaceReport, format_duration, rounds_left_message
 from groundgrasp.training.run import _callbacks
 
 
@@ -92,3 +92,10 @@ def test_pace_inside_a_lightning_fit_counts_the_runs_steps():
 def test_the_default_callbacks_report_the_pace(tmp_path):
     cfg = compose(["experiment=quickstart"], output_dir=tmp_path)
     assert any(isinstance(c, PaceReport) for c in _callbacks(cfg))
+
+
+def test_etrgb_rounds_left_message():
+    assert rounds_left_message(0, 5, 300.0) is None  # round 0 explores without the model
+    assert rounds_left_message(4, 5, 300.0) is None  # nothing left
+    msg = rounds_left_message(1, 5, 300.0)
+    assert msg.startswith("pace: about 15 min for the 3 remaining online round(s)")

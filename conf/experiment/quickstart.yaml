@@ -1,5 +1,6 @@
 # @package _global_
-# ETOG on the bundled synthetic tabletop data, on a 2-core CPU in under 10 minutes:
+# ETOG on the bundled synthetic tabletop data, on a 2-core CPU in under 10 minutes (530-564 s on the
+# EPYC of 2026-12-18; 2.6-4x that on the slowest 2-core EPYC seen: the run prints its pace 25 steps in):
 #   python src/train.py experiment=quickstart
 # On the mini CLIP pretrained here (backbone=mini, frozen; backbone.weights=null gives the same
 # architecture with random weights, for contrast) at 160 px, a 64-wide decoder, no dropout

@@ -1,6 +1,7 @@
 # @package _global_
 # ETRG-B learnt by self-supervision in the simulator, on a 2-core CPU in 10-45 minutes (fp32: 626 s to
-# 2,675 s on one AMD EPYC model, whose speed drifts by hours; 672 s in bf16 on a Xeon with AMX):
+# 2,675 s on one AMD EPYC model, whose speed drifts by hours; 672 s in bf16 on a Xeon with AMX; about
+# an hour, estimated from its step and episode costs, on the slowest 2-core EPYC seen):
 #   python src/train.py experiment=quickstart_rga           (task.model.depth=true: with depth)
 # Online rounds of collection (2 processes) and training, a short replay, then the three
 # scenarios on 50 seeded cases each next to the oracle and random-object baselines.

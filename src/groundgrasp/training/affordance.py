@@ -33,7 +33,7 @@ from omegaconf import DictConfig
 from ..data.episodes import AffordanceEpisodes, EpisodeDataModule, collate, heightmap_inputs
 from ..data.tokenizer import tokenize
 from .module import parameter_groups
-from .pace import format_duration
+from .pace import rounds_left_message
 
 log = logging.getLogger(__name__)
 VALID_HEIGHT = 0.004  # m: grasp only where something stands above the table
@@ -273,10 +273,9 @@ def train_affordance(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]
             print(f"online round {k}: epsilon {epsilon:.2f}, {rec['episodes']} episodes, referred object lifted "
                   f"{100 * rec['target_success']:.1f}%, anything lifted {100 * rec['any_success']:.1f}%, loss {loss:.4f} "
                   f"({rec['collect_s']:.0f} s collecting, {rec['train_s']:.0f} s training)", flush=True)
-            if 0 < k < int(online.rounds) - 1:  # round 0 explores without the model: a poor guide to the pace
-                left = int(online.rounds) - 1 - k
-                print(f"pace: about {format_duration(left * (rec['collect_s'] + rec['train_s']))} for the {left} remaining "
-                      "online round(s) at this round's pace, then the replay and the simulator evaluation", flush=True)
+            pace = rounds_left_message(k, int(online.rounds), rec["collect_s"] + rec["train_s"])
+            if pace:
+                print(pace, flush=True)
             (out / "online_history.json").write_text(json.dumps(history, indent=2))
     if not roots:
         raise ValueError("task=rga needs episodes: task.online.rounds > 0 (collect online) or data.episodes=[folders]")

@@ -64,3 +64,13 @@ class PaceReport(Callback):
             f"the remaining {left:,} of {int(total):,} steps, plus validation and testing"
         )
         rank_zero_info(self.message)
+
+
+def rounds_left_message(round_index: int, rounds: int, round_seconds: float) -> str | None:
+    """ETRG-B's online rounds: the time the rounds after `round_index` will take at this round's
+    pace; None after round 0 (it explores without the model: a poor guide) and after the last."""
+    left = rounds - 1 - round_index
+    if round_index == 0 or left <= 0:
+        return None
+    return (f"pace: about {format_duration(left * round_seconds)} for the {left} remaining online round(s) at this "
+            "round's pace, then the replay and the simulator evaluation")
