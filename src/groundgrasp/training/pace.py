@@ -2,7 +2,7 @@
 gives the same numbers everywhere), which makes the wall time a property of the CPU.
 
 The same quickstart step (ETOG, batch 8, 160 px, fp32, 2 threads) took 0.27 s on one 2-core AMD
-EPYC and 0.71-1.04 s on another of the same name and flags, so "about 10 minutes" on one is half
+EPYC and 0.71-1.07 s on another of the same name and flags, so "about 10 minutes" on one is half
 an hour on the other. Lightning's progress bar gives the current epoch's remaining time only;
 this prints the whole run's once, a few steps in.
 """
