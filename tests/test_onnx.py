@@ -22,6 +22,26 @@ TINY = {"image_size": 128, "dim": 64, "decoder_ffn_dim": 64}
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
 
 
+def reuse_export(monkeypatch, path) -> list:
+    """`Predictor(model, backend=...)` exports the model on the spot with `export_onnx`. The export
+    itself is tested where `path` was written, from the same model, so the on-the-spot path gets a
+    copy of that file instead of a second export (a minute here): what is left to test is the
+    wiring around it. Returns the models it was asked to export."""
+    import shutil
+
+    import groundgrasp.onnx_export
+
+    asked = []
+
+    def copy(model, out, opset=18):
+        asked.append(model)
+        shutil.copyfile(path, out)
+        return out
+
+    monkeypatch.setattr(groundgrasp.onnx_export, "export_onnx", copy)
+    return asked
+
+
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +100,7 @@ def test_onnxruntime_predictor_and_predict_command_match_pytorch(exported):
     assert record["task"] == "rgs" and got["mask_area"] == want.area and len(got["grasps"]) == len(want.grasps)
 
 
-def test_vit_exports_and_onnx_refuses_what_it_cannot_use(tmp_path):
+def test_vit_exports_and_onnx_refuses_what_it_cannot_use(tmp_path, monkeypatch):
     from groundgrasp.onnx_export import OnnxExportError, export_onnx, load_onnx
 
     model = perturbed(create_model("res", "tiny_vit", **TINY))
@@ -88,7 +108,10 @@ def test_vit_exports_and_onnx_refuses_what_it_cannot_use(tmp_path):
     rng = np.random.default_rng(1)
     rgb = rng.integers(0, 255, (80, 120, 3), dtype=np.uint8)
     a = Predictor(model)(rgb, "the mug")
+    asked = reuse_export(monkeypatch, path)
     b = Predictor(model, backend="onnxruntime")(rgb, "the mug")  # exported on the spot
+    assert asked == [model]
+    monkeypatch.undo()
     c = Predictor(load_onnx(path))(rgb, "the mug")
     assert np.abs(a.probability - b.probability).max() < 1e-3 and np.abs(a.probability - c.probability).max() < 1e-3
     with pytest.raises(OnnxExportError, match="does not exist"):
@@ -222,6 +245,7 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
     depth = rng.uniform(0.5, 1.0, (96, 150)).astype(np.float32)
     sentences = ["the red mug", "the apple"]
     want = Predictor(model)(rgb, sentences, depth=depth)
+    asked = reuse_export(monkeypatch, path)
     for predictor in (Predictor(load_openvino(path, threads=1)), Predictor(load_onnx(path), backend="openvino"),
                       Predictor(model, backend="openvino")):  # a file, an ONNX Runtime model, a PyTorch model exported on the spot
         assert predictor.backend == "openvino"
@@ -229,6 +253,7 @@ def test_openvino_backend_matches_pytorch_runs_int8_and_refuses_what_it_cannot_u
         for a, b in zip(want, got):  # two sentences: each call's outputs are copied out of OpenVINO's buffers
             assert np.abs(a.probability - b.probability).max() < 1e-3
             assert [round(g.x) for g in a.grasps] == [round(g.x) for g in b.grasps]
+    assert asked == [model]
     if openvino_has_bf16():
         got = Predictor(load_openvino(path, precision="bf16"), precision="bf16")(rgb, sentences, depth=depth)
         assert max(np.abs(a.probability - b.probability).max() for a, b in zip(want, got)) < 0.03

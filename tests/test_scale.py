@@ -52,9 +52,8 @@ def test_two_process_ddp_gives_the_single_process_metrics(synthetic_root, tmp_pa
 def test_sigkill_mid_epoch_then_resume_ends_like_an_uninterrupted_run(synthetic_root, tmp_path):
     args = tiny_train_overrides(synthetic_root, tmp_path) + ["trainer.max_epochs=3", "trainer.limit_train_batches=24",
                                                              "task.visualise.samples=0"]
+    # (that a seed's rerun gives the same numbers is test_quickstart's; here only the interrupted run is compared)
     _run("src/train.py", args + [f"hydra.run.dir={tmp_path / 'whole'}"])
-    _run("src/train.py", args + [f"hydra.run.dir={tmp_path / 'again'}"])
-    assert _metrics(tmp_path / "whole") == _metrics(tmp_path / "again")  # same seed, same numbers
 
     cut = tmp_path / "cut"
     proc = subprocess.Popen([PY, "src/train.py", *args, f"hydra.run.dir={cut}"], cwd=ROOT,
@@ -119,13 +118,60 @@ def test_slurm_launcher_ties_tasks_per_node_to_devices():
     assert cfg.trainer.strategy == "ddp"
 
 
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
+SMOKE = ["debug=smoke", "threads=2", "logger=none"]
+
+
+def _smoke_groups() -> list[list[str]]:
+    """The experiments grouped by their debug=smoke config with the dataset set aside.
+
+    Under debug=smoke every experiment reads the generated dataset of its task's format, so the
+    ETOG rows of one backbone (RefCOCO, RefCOCO+, RefCOCOg) run the very same job; one run per group
+    covers them. A new experiment with anything else of its own forms a group of its own."""
+    from omegaconf import OmegaConf
+
+    groups: dict[str, list[str]] = {}
+    for name in EXPERIMENTS:
+        cfg = OmegaConf.to_container(compose([f"experiment={name}", *SMOKE]), resolve=False)
+        cfg.pop("data")
+        groups.setdefault(json.dumps(cfg, sort_keys=True, default=str), []).append(name)
+    return list(groups.values())
+
+
+def test_every_experiment_composes_for_its_real_dataset(tmp_path):
+    """Each experiment as a user runs it (its real dataset, weights and trainer, no smoke): every
+    value resolves, its data module, callbacks and loggers instantiate, and its trainer and model
+    name classes that exist. What data=... points at is read only by the smoke runs' loaders and
+    the real-layout reader tests, so this is the part of a dataset's config they cannot see."""
+    import hydra
+    from omegaconf import OmegaConf
+
+    from groundgrasp.training.run import _callbacks, _loggers, build_datamodule, model_config
+
+    for name in EXPERIMENTS:
+        cfg = compose([f"experiment={name}", f"paths.log_dir={tmp_path / 'logs'}"], output_dir=tmp_path / name)
+        OmegaConf.resolve(cfg)
+        dm = build_datamodule(cfg)
+        assert type(dm) is hydra.utils.get_class(cfg.data._target_), name
+        hydra.utils.get_class(cfg.trainer._target_)
+        assert _callbacks(cfg) and _loggers(cfg) is not None, name
+        model = model_config(cfg)
+        assert model["task"] == cfg.task.name and model["backbone"]["name"] == cfg.backbone.name, name
+        if name.startswith("etog_"):  # the row's dataset is the one in its name
+            want = name.split("_", 2)[2].replace("refcoco_plus", "refcoco+")
+            assert cfg.data.dataset == want, (name, cfg.data.dataset)
+
+
 @pytest.mark.slow
 def test_a_multirun_over_every_experiment_runs_with_debug_smoke(tmp_path):
-    experiments = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
-    _run("src/train.py", ["-m", "experiment=glob(*)", "debug=smoke", "threads=2", f"paths.log_dir={tmp_path / 'logs'}",
-                          f"paths.data_dir={tmp_path / 'data'}", "logger=none"], timeout=1800)
+    groups = _smoke_groups()
+    assert sum(map(len, groups)) == len(EXPERIMENTS) >= 15
+    assert ["etog_r50_refcoco", "etog_r50_refcoco_plus", "etog_r50_refcocog"] in groups  # the grouping groups
+    chosen = [g[0] for g in groups]
+    _run("src/train.py", ["-m", f"experiment={','.join(chosen)}", *SMOKE, f"paths.log_dir={tmp_path / 'logs'}",
+                          f"paths.data_dir={tmp_path / 'data'}"], timeout=1800)
     done = sorted((tmp_path / "logs").glob("*/multiruns/*/*/metrics.json"))
-    assert len(done) == len(experiments) >= 15
+    assert len(done) == len(chosen)
     from omegaconf import OmegaConf
 
     ran = set()

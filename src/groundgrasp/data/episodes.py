@@ -114,11 +114,11 @@ class EpisodeDataModule(_GroundingDataModule):
 
     collate_fn = staticmethod(collate)
 
-    def __init__(self, roots: list[str | Path], image_size: int = 224, context_length: int = 20, batch_size: int = 32,
+    def __init__(self, episodes: list[str | Path], image_size: int = 224, context_length: int = 20, batch_size: int = 32,
                  eval_batch_size: int = 64, num_workers: int = 0, val_fraction: float = 0.05, seed: int = 0,
                  lifted_region: bool = False):
         super().__init__("train", "val", None, batch_size, eval_batch_size, num_workers, seed, ["val"])
-        self.roots = [Path(r) for r in roots]
+        self.roots = [Path(r) for r in episodes]
         self.image_size, self.context_length, self.val_fraction = image_size, context_length, val_fraction
         self.lifted_region = lifted_region
         self._all: AffordanceEpisodes | None = None

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from ..data.episodes import AffordanceEpisodes, EpisodeDataModule, collate, heightmap_inputs
+from ..data.episodes import AffordanceEpisodes, collate, heightmap_inputs
 from ..data.tokenizer import tokenize
 from .module import parameter_groups
 from .pace import rounds_left_message
@@ -282,10 +282,9 @@ def train_affordance(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]
     metrics: dict[str, Any] = {}
     trainer = None
     if int(cfg.trainer.get("max_epochs") or 0) > 0:
-        datamodule = EpisodeDataModule(roots, cfg.backbone.image_size, cfg.backbone.context_length,
-                                       batch_size=int(cfg.data.batch_size), eval_batch_size=int(cfg.data.eval_batch_size),
-                                       num_workers=int(cfg.data.num_workers), val_fraction=float(cfg.data.val_fraction),
-                                       seed=int(cfg.seed), lifted_region=bool(cfg.data.get("lifted_region", False)))
+        # data=sim_episodes as composed, with this run's folders (collected online + data.episodes) to replay
+        datamodule = hydra.utils.instantiate(cfg.data, episodes=[str(r) for r in roots], image_size=cfg.backbone.image_size,
+                                             context_length=cfg.backbone.context_length, seed=int(cfg.seed))
         loggers = _loggers(cfg)
         callbacks = [c for c in _callbacks(cfg) if not isinstance(c, L.pytorch.callbacks.LearningRateMonitor) or loggers]
         callbacks = [c for c in callbacks if type(c).__name__ != "ValidationPictures"]
