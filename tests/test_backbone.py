@@ -165,9 +165,16 @@ def test_bad_backbone_name_and_image_size():
 
 
 def test_offline_openai_tag_fails_with_what_was_tried(monkeypatch, tmp_path):
+    import urllib.error
+
+    import open_clip.pretrained
+
     import groundgrasp.backbones.frozen_clip as fc
 
+    def offline(cfg, *args, **kwargs):  # what a machine without a network gets, without waiting for its timeout
+        raise urllib.error.URLError("[Errno -3] Temporary failure in name resolution")
+
     monkeypatch.setattr(fc, "OPENAI_CACHE", tmp_path)
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    with pytest.raises(WeightsError, match=r"tried .*RN50.pt.*open_clip download"):
+    monkeypatch.setattr(open_clip.pretrained, "download_pretrained", offline)
+    with pytest.raises(WeightsError, match=r"tried .*RN50.pt.*open_clip download of RN50-quickgelu/openai \(URLError: .*name resolution"):
         fc._resolve_openai(fc.get_backbone_spec("r50"))
