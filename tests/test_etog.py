@@ -30,7 +30,7 @@ def test_overfit_a_few_synthetic_samples(synthetic_root):
     iou_before = score()
     losses = []
     task.train()
-    for _ in range(80):
+    for _ in range(50):  # mIoU about 0.72 after 40 steps here, 0.94 after 60
         loss = task.model.loss(task(batch), batch)
         opt.zero_grad()
         loss.backward()

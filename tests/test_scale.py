@@ -29,10 +29,12 @@ def _metrics(run_dir) -> dict:
 def test_two_process_ddp_gives_the_single_process_metrics(synthetic_root, tmp_path):
     args = tiny_train_overrides(synthetic_root, tmp_path) + ["trainer.limit_val_batches=null", "trainer.limit_test_batches=null",
                                                              "task.visualise.samples=0"]
-    _run("src/train.py", args + ["test_after_training=false", f"hydra.run.dir={tmp_path / 'one'}"])
+    from groundgrasp.training.run import evaluate, train
+
+    train(compose(args + ["test_after_training=false"], output_dir=tmp_path / "one"))  # in this process: no start-up
     ckpt = tmp_path / "one" / "checkpoints" / "last.ckpt"
-    # the same checkpoint validated by one process and by two DDP processes (gloo): every split
-    _run("src/eval.py", args + [f"ckpt_path={ckpt}", f"hydra.run.dir={tmp_path / 'eval1'}"])
+    # the same checkpoint evaluated by one process and by two DDP processes (gloo): every split
+    evaluate(compose(args + [f"ckpt_path={ckpt}"], config_name="eval", output_dir=tmp_path / "eval1"))
     _run("src/eval.py", args + [f"ckpt_path={ckpt}", "trainer=ddp_cpu", "threads=1", f"hydra.run.dir={tmp_path / 'eval2'}"])
     one = json.loads((tmp_path / "eval1" / "test_metrics.json").read_text())["splits"]
     two = json.loads((tmp_path / "eval2" / "test_metrics.json").read_text())["splits"]
