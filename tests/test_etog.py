@@ -1,5 +1,6 @@
 """ETOG learns: an overfit run on a few synthetic samples, and the random-object baseline."""
 
+import pytest
 import torch
 
 from groundgrasp.baselines import random_object_miou
@@ -46,3 +47,21 @@ def test_random_object_baseline_is_well_below_one(synthetic_root):
     ds = ReferDataset(synthetic_root, "synthetic_res", "unc", "val", synthetic_root / "images" / "train2014", allowed_splits=("val",))
     miou = random_object_miou(ds)
     assert 0.05 < miou < 0.5
+
+
+def test_mask_pos_weight_weighs_the_object_pixels_and_is_recorded_only_when_set():
+    from groundgrasp.models.etog import ETOG
+
+    backbone = {"name": "tiny", "weights": None, "image_size": 64, "context_length": 17}
+    torch.manual_seed(0)
+    plain = ETOG(backbone, dim=32, decoder_ffn_dim=32)
+    weighted = ETOG(backbone, dim=32, decoder_ffn_dim=32, mask_pos_weight=4.0)
+    assert "mask_pos_weight" not in plain.config and weighted.config["mask_pos_weight"] == 4.0
+    logits = torch.randn(2, 1, 64, 64)
+    mask = (torch.rand(2, 1, 64, 64) < 0.05).float()
+    out = type("Out", (), {"logits": logits})()
+    a, b = plain.loss_terms(out, {"mask": mask}), weighted.loss_terms(out, {"mask": mask})
+    pos = torch.nn.functional.softplus(-logits)[mask.bool()].sum() / mask.numel()  # the object pixels' BCE share
+    assert torch.allclose(b["bce"] - a["bce"], 3.0 * pos, atol=1e-5) and torch.equal(a["dice"], b["dice"])
+    with pytest.raises(ValueError, match="task.model.mask_pos_weight must be > 0"):
+        ETOG(backbone, mask_pos_weight=0)

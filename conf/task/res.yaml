@@ -8,6 +8,7 @@ model:
   decoder_ffn_dim: 512
   decoder_dropout: 0.1
   loss: bce_dice        # the release; "bce" is the paper's variant
+  mask_pos_weight: 1.0  # the BCE's weight on the object's pixels (1: the release)
 optimizer:
   name: adamw           # the paper says Adam
   lr: 5.0e-5
