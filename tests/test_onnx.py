@@ -42,8 +42,6 @@ def reuse_export(monkeypatch, path) -> list:
     return asked
 
 
-
-
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """A tiny ETRG-A with depth, saved as an artifact and exported with the command line."""

@@ -143,8 +143,8 @@ def _smoke_groups() -> list[list[str]]:
 def test_every_experiment_composes_for_its_real_dataset(tmp_path):
     """Each experiment as a user runs it (its real dataset, weights and trainer, no smoke): every
     value resolves, its data module, callbacks and loggers instantiate, and its trainer and model
-    name classes that exist. What data=... points at is read only by the smoke runs' loaders and
-    the real-layout reader tests, so this is the part of a dataset's config they cannot see."""
+    name classes that exist. The smoke runs replace data=..., so this is where each experiment's
+    own dataset config is checked."""
     import hydra
     from omegaconf import OmegaConf
 
@@ -156,7 +156,8 @@ def test_every_experiment_composes_for_its_real_dataset(tmp_path):
         dm = build_datamodule(cfg)
         assert type(dm) is hydra.utils.get_class(cfg.data._target_), name
         hydra.utils.get_class(cfg.trainer._target_)
-        assert _callbacks(cfg) and _loggers(cfg) is not None, name
+        assert _callbacks(cfg), name
+        _loggers(cfg)  # instantiates each configured logger: a bad one raises here
         model = model_config(cfg)
         assert model["task"] == cfg.task.name and model["backbone"]["name"] == cfg.backbone.name, name
         if name.startswith("etog_"):  # the row's dataset is the one in its name
