@@ -5,7 +5,12 @@ Each quickstart's model is built from its own experiment config (mini CLIP archi
 weights: the cost is the same), given one random batch of the config's size, and timed over
 `--steps` training steps (forward, loss, backward, AdamW) after `--warmup` untimed ones, in fp32
 with the config's threads. The training estimate is the run's step count times the median step;
-validation, testing, data generation and (ETRG-B) the simulator's collection come on top. For
+validation, testing, data generation and (ETRG-B) the simulator's collection come on top.
+
+It also counts a step's floating-point work (forward and backward: the convolutions' and matrix
+products' multiply-adds x 2, `torch.utils.flop_counter`) and times this machine's fp32 matrix
+product with the same threads: the step's achieved GFLOP/s against that rate, and the training
+time the run could not beat here at that rate (its steps x GFLOP / the rate). For
 ETRG-B the rotated affordance head is also timed alone at the config's width and at narrower
 ones (it scores 6 rotations x batch canvases, most of a step's multiply-adds).
 
@@ -25,7 +30,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import cpu_flags, cpu_model  # noqa: E402
+from machine import cpu_flags, cpu_model, gemm_gflops  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICKSTARTS = {  # name: experiment overrides
@@ -80,7 +85,21 @@ def time_steps(step, warmup: int, steps: int) -> list[float]:
     return times
 
 
-def quickstart_step(name: str, warmup: int, steps: int) -> dict:
+def step_gflop(step) -> float:
+    """GFLOP of one call of `step` (a training step: forward, loss and backward), as
+    torch.utils.flop_counter counts them: 2 per multiply-add of the convolutions and matrix
+    products. CPU attention kernels (not in its registry; small at these sequence lengths) and
+    element-wise work (norms, activations, the optimiser) are not counted, so this is the
+    step's least work, not all of it."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        step()
+    return counter.get_total_flops() / 1e9
+
+
+def quickstart_step(name: str, warmup: int, steps: int, gemm: float) -> dict:
     from groundgrasp.training.run import build_module
 
     cfg = compose(QUICKSTARTS[name])
@@ -103,9 +122,12 @@ def quickstart_step(name: str, warmup: int, steps: int) -> dict:
 
     times = time_steps(step, warmup, steps)
     median, n = statistics.median(times), training_steps(cfg)
+    gflop = step_gflop(step)
     row = {"overrides": QUICKSTARTS[name], "task": cfg.task.name, "batch": batch_size, "image_size": int(cfg.backbone.image_size),
            "threads": int(cfg.threads), "channels_last": channels_last, "step_s_median": round(median, 4),
-           "step_s": [round(t, 4) for t in times], "training_steps": n, "training_s_estimate": round(n * median, 1)}
+           "step_s": [round(t, 4) for t in times], "training_steps": n, "training_s_estimate": round(n * median, 1),
+           "step_gflop": round(gflop, 2), "step_gflops_achieved": round(gflop / median, 1),
+           "training_s_at_gemm_rate": round(n * gflop / gemm, 1)}
     if cfg.task.name == "rga":
         row["head"] = affordance_head_costs(model, inputs, warmup, steps)
     return row
@@ -150,16 +172,21 @@ def main() -> None:
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     warnings.filterwarnings("ignore")
-    report = {"machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "torch": torch.__version__},
+    threads = sorted({int(compose(QUICKSTARTS[n]).threads) for n in a.quickstarts.split(",") if n in QUICKSTARTS})
+    gemm = {t: gemm_gflops(t) for t in threads}
+    report = {"machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "torch": torch.__version__,
+                          "fp32_gemm_1024_gflops": {str(t): round(g, 1) for t, g in gemm.items()}},
               "command": "python benchmarks/bench_quickstart_step.py " + " ".join(sys.argv[1:]),
               "precision": "fp32", "quickstarts": {}}
     for name in a.quickstarts.split(","):
         if name not in QUICKSTARTS:
             raise SystemExit(f"--quickstarts: unknown {name!r}; choose from {sorted(QUICKSTARTS)}")
-        row = quickstart_step(name, a.warmup, a.steps)
+        row = quickstart_step(name, a.warmup, a.steps, gemm[int(compose(QUICKSTARTS[name]).threads)])
         report["quickstarts"][name] = row
         print(f"{name}: {row['step_s_median']:.3f} s per step (batch {row['batch']}, {row['image_size']} px) x "
-              f"{row['training_steps']} steps = about {row['training_s_estimate'] / 60:.0f} min of training"
+              f"{row['training_steps']} steps = about {row['training_s_estimate'] / 60:.0f} min of training; "
+              f"{row['step_gflop']:.1f} GFLOP a step at {row['step_gflops_achieved']:.0f} GFLOP/s, so no less than "
+              f"{row['training_s_at_gemm_rate'] / 60:.0f} min at this machine's matrix-product rate"
               + (f"; head alone {row['head']}" if "head" in row else ""), flush=True)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
