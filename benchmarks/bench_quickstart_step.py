@@ -30,7 +30,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import cpu_flags, cpu_model, gemm_gflops  # noqa: E402
+from compute_bound import gemm_rate  # noqa: E402
+from machine import cpu_flags, cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICKSTARTS = {  # name: experiment overrides
@@ -83,6 +84,17 @@ def time_steps(step, warmup: int, steps: int) -> list[float]:
         step()
         times.append(time.perf_counter() - t)
     return times
+
+
+def gemm_gflops(threads: int) -> float:
+    """This machine's fp32 rate on a 1,024-wide matrix product with `threads` threads, GFLOP/s:
+    about the most a step's convolutions and matrix products reach here."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return 2 * gemm_rate(1024, 15) / 1e9  # gemm_rate counts multiply-adds
+    finally:
+        torch.set_num_threads(before)
 
 
 def step_gflop(step) -> float:
@@ -173,7 +185,7 @@ def main() -> None:
     a = ap.parse_args()
     warnings.filterwarnings("ignore")
     threads = sorted({int(compose(QUICKSTARTS[n]).threads) for n in a.quickstarts.split(",") if n in QUICKSTARTS})
-    gemm = {t: gemm_gflops(t) for t in threads}
+    gemm = {t: gemm_gflops(t) for t in threads}  # the rate a step's work is set against
     report = {"machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "torch": torch.__version__,
                           "fp32_gemm_1024_gflops": {str(t): round(g, 1) for t, g in gemm.items()}},
               "command": "python benchmarks/bench_quickstart_step.py " + " ".join(sys.argv[1:]),
