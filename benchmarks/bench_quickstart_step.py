@@ -20,6 +20,7 @@ ones (it scores 6 rotations x batch canvases, most of a step's multiply-adds).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
@@ -86,9 +87,11 @@ def time_steps(step, warmup: int, steps: int) -> list[float]:
     return times
 
 
+@functools.cache
 def gemm_gflops(threads: int) -> float:
     """This machine's fp32 rate on a 1,024-wide matrix product with `threads` threads, GFLOP/s:
-    about the most a step's convolutions and matrix products reach here."""
+    about the most a step's convolutions and matrix products reach here (timed once per thread
+    count, before that count's first step is timed)."""
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -111,10 +114,11 @@ def step_gflop(step) -> float:
     return counter.get_total_flops() / 1e9
 
 
-def quickstart_step(name: str, warmup: int, steps: int, gemm: float) -> dict:
+def quickstart_step(name: str, warmup: int, steps: int) -> dict:
     from groundgrasp.training.run import build_module
 
     cfg = compose(QUICKSTARTS[name])
+    gemm = gemm_gflops(int(cfg.threads))
     torch.set_num_threads(int(cfg.threads))
     model = build_module(cfg).model.train()
     channels_last = bool(cfg.get("channels_last", False))
@@ -184,16 +188,15 @@ def main() -> None:
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     warnings.filterwarnings("ignore")
-    threads = sorted({int(compose(QUICKSTARTS[n]).threads) for n in a.quickstarts.split(",") if n in QUICKSTARTS})
-    gemm = {t: gemm_gflops(t) for t in threads}  # the rate a step's work is set against
     report = {"machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "torch": torch.__version__,
-                          "fp32_gemm_1024_gflops": {str(t): round(g, 1) for t, g in gemm.items()}},
+                          "fp32_gemm_1024_gflops": {}},
               "command": "python benchmarks/bench_quickstart_step.py " + " ".join(sys.argv[1:]),
               "precision": "fp32", "quickstarts": {}}
     for name in a.quickstarts.split(","):
         if name not in QUICKSTARTS:
             raise SystemExit(f"--quickstarts: unknown {name!r}; choose from {sorted(QUICKSTARTS)}")
-        row = quickstart_step(name, a.warmup, a.steps, gemm[int(compose(QUICKSTARTS[name]).threads)])
+        row = quickstart_step(name, a.warmup, a.steps)
+        report["machine"]["fp32_gemm_1024_gflops"][str(row["threads"])] = round(gemm_gflops(row["threads"]), 1)
         report["quickstarts"][name] = row
         print(f"{name}: {row['step_s_median']:.3f} s per step (batch {row['batch']}, {row['image_size']} px) x "
               f"{row['training_steps']} steps = about {row['training_s_estimate'] / 60:.0f} min of training; "
