@@ -40,8 +40,24 @@ def test_pretraining_is_deterministic_from_its_seed(smoke_weights):
     assert sha256_of(tmp / "a" / "mini_clip.safetensors") == rec["a"]["sha256"]
     on_disk = json.loads((tmp / "a" / "mini_clip.json").read_text())
     assert on_disk["sha256"] == rec["a"]["sha256"] and on_disk["recipe"]["config"]["seed"] == 0
-    assert set(on_disk["zero_shot"]) >= {"colour_accuracy", "colour_chance", "category_accuracy", "referring_accuracy"}
+    assert set(on_disk["zero_shot"]) >= {"colour_accuracy", "colour_chance", "category_accuracy", "referring_accuracy",
+                                         "position_accuracy", "position_chance", "position_commonest"}
+    assert "position" not in rec["a"]["history"][0], "the position term is off in the shipped recipe"
     assert not list((tmp / "a").glob(".*tmp*")), "temporary files left behind"
+
+
+def test_the_position_term_is_trained_when_weighted(tmp_path):
+    """pretrain.position_weight > 0 adds the nine-way position term to the loss (logged as
+    `position`); it changes the weights, and its zero-shot check scores position too."""
+    import math
+
+    rec = pretrain(PretrainConfig(seed=0, position_weight=1.0, **SMOKE), tmp_path / "mini_clip.safetensors", progress=False)
+    first = rec["history"][0]
+    assert "position" in first and 0 < first["position"] < 2 * math.log(9)
+    assert math.isclose(first["loss"], first["caption"] + first["description"] + first["referring"] + first["position"], abs_tol=1e-3)
+    assert rec["recipe"]["config"]["position_weight"] == 1.0
+    z = rec["zero_shot"]
+    assert z["position_chance"] == pytest.approx(1 / 9) and 1 / 9 <= z["position_commonest"] <= 1 and 0 <= z["position_accuracy"] <= 1
 
 
 def test_pretrained_file_loads_as_backbone_weights(smoke_weights):
@@ -180,8 +196,10 @@ def test_pretrain_entry_point_composes():
     # bf16=auto is the shipped file's bf16=true on a CPU with bf16 arithmetic, where it was made
     # (1.5 s a step; emulated bf16 takes 12x that), and fp32 elsewhere
     assert full.bf16 == "auto" and shipped["bf16"] is True
-    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == {**shipped, "bf16": "auto"}, \
-        "conf/pretrain/mini.yaml is no longer the shipped file's recipe"
+    # position_weight came after the shipped file: its 0 (no such term) is that file's recipe
+    assert "position_weight" not in shipped and full.position_weight == 0.0
+    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == \
+        {**shipped, "bf16": "auto", "position_weight": 0.0}, "conf/pretrain/mini.yaml is no longer the shipped file's recipe"
     with pytest.raises(ValueError, match="unknown pretraining option"):
         PretrainConfig.from_dict({"stepz": 3})
     assert (ROOT / "src" / "pretrain.py").is_file()

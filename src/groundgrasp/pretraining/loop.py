@@ -6,7 +6,11 @@ tower downstream: the attention pool run densely (every position a query), then
 
 - the mean over positions, against the scene caption;
 - the mask-weighted mean over an object's positions, against a description of that object
-  (all objects of the batch) and against a referring expression (the objects of its scene).
+  (all objects of the batch) and against a referring expression (the objects of its scene);
+- optionally (`position_weight`, 0 in the shipped recipe) the same object embedding classified
+  among the nine position phrases ("an object on the left", ...): object descriptions and
+  referring expressions rarely need a position word to tell their pair from the negatives, and
+  the shipped CLIP embeds "the mug on the left" and "the mug on the right" almost alike.
 
 Everything is counted in steps and drawn from generators seeded by (seed, step), so a seed
 gives the same weight file on every run with the same thread count.
@@ -32,6 +36,7 @@ from ..data.letterbox import letterbox_image, letterbox_mask
 from ..data.tokenizer import tokenize
 from ..modules.vl_adapter import causal_mask, dense_attention_pool
 from ..sim.catalogue import CATALOGUE, COLOURS
+from ..sim.language import CELL_PHRASES
 from .pairs import (
     PRETRAIN_STREAM,
     PretrainScene,
@@ -58,6 +63,7 @@ class PretrainConfig:
     grad_clip: float = 1.0
     image_sizes: tuple[int, ...] = (224, 160, 128)  # cycled per step: the downstream quickstarts' sizes
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # scene caption, object description, referring
+    position_weight: float = 0.0  # the nine-way position term (0: the shipped recipe, which predates it)
     bf16: bool | str = "auto"  # bf16 autocast; "auto": only where the CPU computes bf16 (else fp32)
     workers: int = 2
     threads: int = 2
@@ -155,13 +161,18 @@ class Batch:
     descriptions: list[str]
     referred: list[list[int]]  # per scene, objects with a referring expression
     expressions: list[list[str]]
+    described_cells: list[int]  # per description, its object's cell (an index into CELLS)
+
+
+CELLS = list(CELL_PHRASES)  # the nine grid cells of sim.language, in its order
+POSITION_TEXTS = [f"an object {CELL_PHRASES[c]}" for c in CELLS]
 
 
 def make_batch(scenes: list[PretrainScene], size: int, rng: np.random.Generator) -> Batch:
     images, labels = letterbox_batch(scenes, size)
     captions = [scene_caption(s, rng) for s in scenes]
     seen: set[str] = set()
-    described, descriptions, referred, expressions = [], [], [], []
+    described, descriptions, referred, expressions, cells = [], [], [], [], []
     for s, lab in zip(scenes, labels):
         present = set(np.unique(lab).tolist())  # an object cropped away by nothing: still check
         d_objs, r_objs, r_texts = [], [], []
@@ -173,6 +184,7 @@ def make_batch(scenes: list[PretrainScene], size: int, rng: np.random.Generator)
                 seen.add(text)
                 d_objs.append(r.index)
                 descriptions.append(text)
+                cells.append(CELLS.index(r.cell))
             expr = referring_expression(r, s, rng)
             if expr is not None and expr not in r_texts:
                 r_objs.append(r.index)
@@ -180,22 +192,28 @@ def make_batch(scenes: list[PretrainScene], size: int, rng: np.random.Generator)
         described.append(d_objs)
         referred.append(r_objs)
         expressions.append(r_texts)
-    return Batch(images, labels, captions, described, descriptions, referred, expressions)
+    return Batch(images, labels, captions, described, descriptions, referred, expressions, cells)
 
 
-def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: bool) -> dict[str, torch.Tensor]:
+def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: bool,
+                 position: bool = False) -> dict[str, torch.Tensor]:
+    """The contrastive terms of one batch; with `position`, also the nine-way position term."""
     scale = clip.logit_scale.exp()
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         dense = dense_image_embeddings(clip, batch.images)
         # captions are long, phrases short: encoded apart, each cut to its own longest
         text = torch.cat([encode_text(clip, batch.captions),
                           encode_text(clip, batch.descriptions + [t for ts in batch.expressions for t in ts])]).float()
+        position_text = encode_text(clip, POSITION_TEXTS).float() if position else None
     dense = dense.float()
     nc, nd = len(batch.captions), len(batch.descriptions)
     scene_emb = F.normalize(dense.flatten(2).mean(-1), dim=-1)
     losses = {"caption": loss_fn(scene_emb, text[:nc], scale)}
     desc_emb = F.normalize(region_embeddings(dense, batch.labels, batch.described), dim=-1)
     losses["description"] = loss_fn(desc_emb, text[nc:nc + nd], scale)
+    if position:  # each described object against the nine phrases, its own cell the answer
+        target = torch.tensor(batch.described_cells, dtype=torch.long)
+        losses["position"] = F.cross_entropy(scale * desc_emb @ position_text.T, target)
     ref_emb = F.normalize(region_embeddings(dense, batch.labels, batch.referred), dim=-1)
     ref_text = text[nc + nd:]
     per_scene, start = [], 0
@@ -213,17 +231,21 @@ def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: b
 @torch.no_grad()
 def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: int = 224, batch_size: int = 32) -> dict[str, float]:
     """Accuracy on held-out scenes' objects, each as its mask-pooled dense embedding:
-    colour among the 10 colours ("a red object"), category among the catalogue ("a mug"), and
-    the referred object among its scene's objects for a unique referring expression; with the
-    chance level of each (uniform for colour and category, 1/objects for referring)."""
+    colour among the 10 colours ("a red object"), category among the catalogue ("a mug"), the
+    grid cell among the nine position phrases ("an object on the left"), and the referred
+    object among its scene's objects for a unique referring expression; with the chance level
+    of each (uniform for colour, category and position, 1/objects for referring) and, for
+    position, the share of the commonest cell (objects sit in the middle more often)."""
     was_training = clip.training
     clip.eval()
     colours = list(COLOURS)
     names = sorted({it.name for it in CATALOGUE})
     colour_text = encode_text(clip, [f"a {c} object" for c in colours])
     name_text = encode_text(clip, [f"a {n}" for n in names])
+    position_text = encode_text(clip, POSITION_TEXTS)
     rng = np.random.default_rng(12345)
-    hits = {"colour": [], "category": [], "referring": []}
+    hits = {"colour": [], "category": [], "position": [], "referring": []}
+    cells_seen = []
     chance_ref = []
     for i in range(0, len(scenes), batch_size):
         chunk = scenes[i:i + batch_size]
@@ -239,6 +261,8 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
                 r = s.referents[k]
                 hits["colour"].append(colours[int((colour_text @ e).argmax())] == r.colour)
                 hits["category"].append(names[int((name_text @ e).argmax())] == r.name)
+                hits["position"].append(CELLS[int((position_text @ e).argmax())] == r.cell)
+                cells_seen.append(r.cell)
                 expr = referring_expression(r, s, rng)
                 if expr is not None and len(objs) >= 2:
                     t = encode_text(clip, [expr])[0]
@@ -248,6 +272,8 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
     return {
         "colour_accuracy": float(np.mean(hits["colour"])), "colour_chance": 1.0 / len(colours),
         "category_accuracy": float(np.mean(hits["category"])), "category_chance": 1.0 / len(names),
+        "position_accuracy": float(np.mean(hits["position"])), "position_chance": 1.0 / len(CELLS),
+        "position_commonest": max(cells_seen.count(c) for c in CELLS) / len(cells_seen),
         "referring_accuracy": float(np.mean(hits["referring"])) if hits["referring"] else float("nan"),
         "referring_chance": float(np.mean(chance_ref)) if chance_ref else float("nan"),
         "objects": len(hits["colour"]), "expressions": len(hits["referring"]),
@@ -257,7 +283,9 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
 def format_zero_shot(name: str, z: dict[str, float]) -> str:
     return (f"{name}: colour {100 * z['colour_accuracy']:.1f}% (chance {100 * z['colour_chance']:.1f}%), "
             f"category {100 * z['category_accuracy']:.1f}% (chance {100 * z['category_chance']:.1f}%), "
-            f"referring {100 * z['referring_accuracy']:.1f}% (chance {100 * z['referring_chance']:.1f}%) "
+            + (f"position {100 * z['position_accuracy']:.1f}% (chance {100 * z['position_chance']:.1f}%, "
+               f"commonest cell {100 * z['position_commonest']:.1f}%), " if "position_accuracy" in z else "")
+            + f"referring {100 * z['referring_accuracy']:.1f}% (chance {100 * z['referring_chance']:.1f}%) "
             f"on {z['objects']} held-out objects / {z['expressions']} expressions")
 
 
@@ -311,8 +339,10 @@ def pretrain(cfg: PretrainConfig, out: str | Path, recipe: dict[str, Any] | None
         chunk = [train_scenes[i] for i in order[pos:pos + cfg.batch_size]]
         pos += cfg.batch_size
         batch = make_batch(chunk, cfg.image_sizes[step % len(cfg.image_sizes)], np.random.default_rng([cfg.seed, 2, step]))
-        losses = batch_losses(clip, batch, loss_fn, cfg.bf16)
+        losses = batch_losses(clip, batch, loss_fn, cfg.bf16, position=cfg.position_weight > 0)
         total = sum(w * losses[k] for w, k in zip(cfg.loss_weights, ("caption", "description", "referring")))
+        if cfg.position_weight > 0:
+            total = total + cfg.position_weight * losses["position"]
         if not torch.isfinite(total):
             raise FloatingPointError(f"pretraining loss is {total.item()} at step {step}; lower pretrain.lr")
         opt.zero_grad(set_to_none=True)
