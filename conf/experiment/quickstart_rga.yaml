@@ -36,7 +36,7 @@ task:
     epsilon: [0.5, 0.2]
     # Half the collection scenes laid out like the test scenarios (three identical instances of
     # the target's category): ordinary scenes rarely need a position word. Over seeds 0-2 (fp32)
-    # grounding 35.1 +- 5.1 against 28.4 +- 1.5 with 0 (README, "Why the targets are missed").
+    # grounding 35.1 +- 5.1 against 28.4 +- 1.5 with 0 (benchmarks/QUICKSTARTS.md, the ETRG-B paragraphs).
     twin_scenes: 0.5
     bf16: auto          # bf16 autocast in the collection rounds where the CPU has bf16 arithmetic
   optimizer:
