@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import cpu_flags, cpu_model  # noqa: E402
+from machine import cpu_flags, cpu_model, write_json  # noqa: E402
 
 ASSIGNMENTS = ("target", "same_category", "landmark", "other_category", "nothing")
 
@@ -148,9 +148,7 @@ def main() -> None:
             print(f"  {kind:<10} {s['sentences']:>5} {s['mIoU']:>6.1f} {s['Prec@0.5']:>6.1f} "
                   + " ".join(f"{s['share'][x]:>14.1f}%" for x in ASSIGNMENTS) + f"  {s['mIoU_where_on_target']}")
     if a.out:
-        tmp = a.out.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(a.out)
+        write_json(a.out, result)
 
 
 if __name__ == "__main__":

@@ -24,3 +24,15 @@ def cpu_flags() -> list[str]:
 def cpu_model() -> str:
     """lscpu's model name, e.g. "AMD EPYC" (results from several machines end up in one file)."""
     return _lscpu("Model name") or platform.processor()
+
+
+def write_json(path, obj) -> None:
+    """Write a results file whole or not at all: an interrupted benchmark leaves the old one."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)

@@ -18,7 +18,6 @@ category. Near 1 means the frozen text tower hands the adapter nearly the same s
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from machine import cpu_flags, cpu_model  # noqa: E402
+from machine import cpu_flags, cpu_model, write_json  # noqa: E402
 
 NAMES = ["mug", "bowl", "banana", "cube"]
 COLOURS = ["red", "blue", "green", "yellow"]
@@ -86,9 +85,7 @@ def main() -> None:
         print(format_zero_shot(label, z))
         print(f"{label}: mean text cosine between sentences differing only in " + ", ".join(f"{k} {v:.3f}" for k, v in t.items()))
     if a.out:
-        tmp = a.out.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(a.out)
+        write_json(a.out, result)
 
 
 if __name__ == "__main__":
