@@ -46,7 +46,7 @@ def test_pretraining_is_deterministic_from_its_seed(smoke_weights):
     assert not list((tmp / "a").glob(".*tmp*")), "temporary files left behind"
 
 
-def test_the_position_term_is_trained_when_weighted(tmp_path):
+def test_the_position_term_is_trained_when_weighted(tmp_path, smoke_weights):
     """pretrain.position_weight > 0 adds the nine-way position term to the loss (logged as
     `position`); it changes the weights, and its zero-shot check scores position too."""
     import math
@@ -56,6 +56,7 @@ def test_the_position_term_is_trained_when_weighted(tmp_path):
     assert "position" in first and 0 < first["position"] < 2 * math.log(9)
     assert math.isclose(first["loss"], first["caption"] + first["description"] + first["referring"] + first["position"], abs_tol=1e-3)
     assert rec["recipe"]["config"]["position_weight"] == 1.0
+    assert rec["sha256"] != smoke_weights[1]["a"]["sha256"], "the same seed without the term gave the same file"
     z = rec["zero_shot"]
     assert z["position_chance"] == pytest.approx(1 / 9) and 1 / 9 <= z["position_commonest"] <= 1 and 0 <= z["position_accuracy"] <= 1
 
