@@ -93,6 +93,7 @@ def analyse(ckpt: Path, split: str, threads: int, batch_size: int, limit: int | 
     category = {a["id"]: a["category_id"] for a in ds.anns.values()}
     n = len(ds) if limit is None else min(limit, len(ds))
     records: list[dict] = []
+    image_masks: dict[int, dict[int, np.ndarray]] = {}
     start = time.perf_counter()
     with torch.inference_mode():
         for lo in range(0, n, batch_size):
@@ -108,7 +109,11 @@ def analyse(ckpt: Path, split: str, threads: int, batch_size: int, limit: int | 
                 pred, target = p.numpy() > 0.35, gt.numpy() > 0
                 union = np.count_nonzero(pred | target)
                 iou = np.count_nonzero(pred & target) / union if union else 0.0
-                masks = {a: polygons_to_mask(ds.anns[a]["segmentation"], h, w) > 0 for a in by_image[s.image_id]}
+                if s.image_id not in image_masks:  # an image's sentences come in a run: decode its objects once per run
+                    image_masks.clear()
+                    image_masks[s.image_id] = {a: polygons_to_mask(ds.anns[a]["segmentation"], h, w) > 0
+                                               for a in by_image[s.image_id]}
+                masks = image_masks[s.image_id]
                 sentence = ds.refs[s.ref_id]["sentences"][s.sent_id]
                 records.append({"kind": sentence.get("kind", "unknown"), "iou": float(iou),
                                 "assigned": assign(pred, s.ann_id, masks, category, ds.categories, sentence["sent"])})
