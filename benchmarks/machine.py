@@ -3,8 +3,10 @@ have AMX, some only AVX-512 BF16)."""
 
 from __future__ import annotations
 
+import json
 import platform
 import subprocess
+from pathlib import Path
 
 
 def _lscpu(field: str) -> str:
@@ -28,9 +30,6 @@ def cpu_model() -> str:
 
 def write_json(path, obj) -> None:
     """Write a results file whole or not at all: an interrupted benchmark leaves the old one."""
-    import json
-    from pathlib import Path
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
