@@ -2,7 +2,8 @@
 scenes, and how far apart the text tower puts sentences that differ in one word group.
 
 The zero-shot check is `groundgrasp.pretraining.loop.zero_shot_check` (colour, category, grid
-cell and referred object of each held-out object, from its mask-pooled embedding) on the
+cell, relation to each nameable landmark and referred object of each held-out object, from its
+mask-pooled embedding) on the
 pretraining stream's scenes `--start` .. `--start + --count - 1` (by default the shipped
 recipe's 240 held-out scenes, which no recipe of 2,400 training scenes trained on).
 

@@ -61,6 +61,44 @@ def test_the_position_term_is_trained_when_weighted(tmp_path, smoke_weights):
     assert z["position_chance"] == pytest.approx(1 / 9) and 1 / 9 <= z["position_commonest"] <= 1 and 0 <= z["position_accuracy"] <= 1
 
 
+def test_the_relation_term_is_trained_when_weighted(tmp_path, smoke_weights):
+    """pretrain.relation_weight > 0 adds the four-way relation term (logged as `relation`); the
+    other texts of a batch are drawn as without it, and the zero-shot check scores relations."""
+    import math
+
+    rec = pretrain(PretrainConfig(seed=0, relation_weight=0.5, **SMOKE), tmp_path / "mini_clip.safetensors", progress=False)
+    first, plain = rec["history"][0], smoke_weights[1]["a"]["history"][0]
+    assert "relation" in first and 0 < first["relation"] < 2 * math.log(4)
+    assert math.isclose(first["loss"], first["caption"] + first["description"] + first["referring"] + 0.5 * first["relation"],
+                        abs_tol=1e-3)
+    # step 0 runs on the same weights: the same texts give the same contrastive terms
+    assert all(first[k] == plain[k] for k in ("caption", "description", "referring"))
+    assert rec["sha256"] != smoke_weights[1]["a"]["sha256"]
+    z = rec["zero_shot"]
+    assert z["relation_chance"] == 0.25 and z["relation_pairs"] > 0 and 0 <= z["relation_accuracy"] <= 1
+
+
+def test_relation_pairs_follow_the_relation_template():
+    """The pairs are those the downstream template can name: a landmark unique by category, of
+    another category, one relation holding; the four sentences differ only in the relation."""
+    from groundgrasp.pretraining.pairs import PretrainScene, relation_pairs, relation_texts
+    from groundgrasp.sim.language import Referent
+
+    def ref(i, name, x, y):
+        return Referent(i, name, "red", "round", (x, y), "middle")
+
+    # mug 0 left of the bowl, mug 1 behind it (y smaller is farther), a banana within 12 px of the bowl
+    refs = [ref(0, "mug", 20, 100), ref(1, "mug", 100, 20), ref(2, "bowl", 100, 100), ref(3, "banana", 105, 104)]
+    scene = PretrainScene(0, "res", np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8), refs)
+    pairs = relation_pairs(scene, {1, 2, 3, 4})
+    assert (0, 2, 0) in pairs and (1, 2, 2) in pairs and (2, 0, 1) not in pairs  # no mug is a landmark: there are two
+    assert (3, 2, 0) not in pairs and (3, 2, 3) not in pairs and not [p for p in pairs if p[:2] == (3, 2)]
+    assert (0, 3, 0) in pairs and (2, 3, 0) not in pairs  # banana is unique; bowl-banana within 12 px: no relation
+    assert relation_pairs(scene, {1, 2, 4}) == [p for p in pairs if 2 not in p[:2]]  # the bowl not visible
+    assert relation_texts(scene, 0, 2) == ["the mug to the left of the bowl", "the mug to the right of the bowl",
+                                           "the mug behind the bowl", "the mug in front of the bowl"]
+
+
 def test_pretrained_file_loads_as_backbone_weights(smoke_weights):
     tmp, rec = smoke_weights
     path = tmp / "a" / "mini_clip.safetensors"
@@ -197,10 +235,12 @@ def test_pretrain_entry_point_composes():
     # bf16=auto is the shipped file's bf16=true on a CPU with bf16 arithmetic, where it was made
     # (1.5 s a step; emulated bf16 takes 12x that), and fp32 elsewhere
     assert full.bf16 == "auto" and shipped["bf16"] is True
-    # position_weight came after the shipped file: its 0 (no such term) is that file's recipe
+    # position_weight and relation_weight came after the shipped file: their 0 (no such term) is its recipe
     assert "position_weight" not in shipped and full.position_weight == 0.0
+    assert "relation_weight" not in shipped and full.relation_weight == 0.0
     assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == \
-        {**shipped, "bf16": "auto", "position_weight": 0.0}, "conf/pretrain/mini.yaml is no longer the shipped file's recipe"
+        {**shipped, "bf16": "auto", "position_weight": 0.0, "relation_weight": 0.0}, \
+        "conf/pretrain/mini.yaml is no longer the shipped file's recipe"
     with pytest.raises(ValueError, match="unknown pretraining option"):
         PretrainConfig.from_dict({"stepz": 3})
     assert (ROOT / "src" / "pretrain.py").is_file()

@@ -10,7 +10,11 @@ tower downstream: the attention pool run densely (every position a query), then
 - optionally (`position_weight`, 0 in the shipped recipe) the same object embedding classified
   among the nine position phrases ("an object on the left", ...): object descriptions and
   referring expressions rarely need a position word to tell their pair from the negatives, and
-  the shipped CLIP embeds "the mug on the left" and "the mug on the right" almost alike.
+  the shipped CLIP embeds "the mug on the left" and "the mug on the right" almost alike;
+- optionally (`relation_weight`, 0 in the shipped recipe) one object per scene classified among
+  the four relation sentences to a landmark ("the mug to the left of / to the right of / behind /
+  in front of the bowl"), the downstream relation template: with the position term, these are
+  what the ETOG quickstart still grounds worst.
 
 Everything is counted in steps and drawn from generators seeded by (seed, step), so a seed
 gives the same weight file on every run with the same thread count.
@@ -42,6 +46,8 @@ from .pairs import (
     PretrainScene,
     object_description,
     referring_expression,
+    relation_pairs,
+    relation_texts,
     render_pretraining_scenes,
     scene_caption,
 )
@@ -64,6 +70,7 @@ class PretrainConfig:
     image_sizes: tuple[int, ...] = (224, 160, 128)  # cycled per step: the downstream quickstarts' sizes
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # scene caption, object description, referring
     position_weight: float = 0.0  # the nine-way position term (0: the shipped recipe, which predates it)
+    relation_weight: float = 0.0  # the four-way relation term (0: the shipped recipe, which predates it)
     bf16: bool | str = "auto"  # bf16 autocast; "auto": only where the CPU computes bf16 (else fp32)
     workers: int = 2
     threads: int = 2
@@ -162,13 +169,20 @@ class Batch:
     referred: list[list[int]]  # per scene, objects with a referring expression
     expressions: list[list[str]]
     described_cells: list[int]  # per description, its object's cell (an index into CELLS)
+    # the relation term: per scene, [object index] or [] (no pair); per example its 4 sentences and answer
+    related: list[list[int]] | None = None
+    relation_sentences: list[str] | None = None
+    relation_answers: list[int] | None = None
 
 
 CELLS = list(CELL_PHRASES)  # the nine grid cells of sim.language, in its order
 POSITION_TEXTS = [f"an object {CELL_PHRASES[c]}" for c in CELLS]
 
 
-def make_batch(scenes: list[PretrainScene], size: int, rng: np.random.Generator) -> Batch:
+def make_batch(scenes: list[PretrainScene], size: int, rng: np.random.Generator,
+               relation_rng: np.random.Generator | None = None) -> Batch:
+    """The batch's texts, drawn from `rng`; with `relation_rng`, also one relation example per
+    scene that has one, drawn from that generator alone (so the other texts stay the same)."""
     images, labels = letterbox_batch(scenes, size)
     captions = [scene_caption(s, rng) for s in scenes]
     seen: set[str] = set()
@@ -192,12 +206,26 @@ def make_batch(scenes: list[PretrainScene], size: int, rng: np.random.Generator)
         described.append(d_objs)
         referred.append(r_objs)
         expressions.append(r_texts)
-    return Batch(images, labels, captions, described, descriptions, referred, expressions, cells)
+    batch = Batch(images, labels, captions, described, descriptions, referred, expressions, cells)
+    if relation_rng is not None:
+        batch.related, batch.relation_sentences, batch.relation_answers = [], [], []
+        for s, lab in zip(scenes, labels):
+            pairs = relation_pairs(s, set(np.unique(lab).tolist()))
+            if not pairs:
+                batch.related.append([])
+                continue
+            obj, landmark, answer = pairs[int(relation_rng.integers(len(pairs)))]
+            batch.related.append([obj])
+            batch.relation_sentences += relation_texts(s, obj, landmark)
+            batch.relation_answers.append(answer)
+    return batch
 
 
 def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: bool,
                  position: bool = False) -> dict[str, torch.Tensor]:
-    """The contrastive terms of one batch; with `position`, also the nine-way position term."""
+    """The contrastive terms of one batch; with `position`, also the nine-way position term;
+    for a batch made with a relation generator, also the four-way relation term."""
+    relation = batch.relation_sentences is not None
     scale = clip.logit_scale.exp()
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         dense = dense_image_embeddings(clip, batch.images)
@@ -205,6 +233,7 @@ def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: b
         text = torch.cat([encode_text(clip, batch.captions),
                           encode_text(clip, batch.descriptions + [t for ts in batch.expressions for t in ts])]).float()
         position_text = encode_text(clip, POSITION_TEXTS).float() if position else None
+        relation_text = encode_text(clip, batch.relation_sentences).float() if relation and batch.relation_sentences else None
     dense = dense.float()
     nc, nd = len(batch.captions), len(batch.descriptions)
     scene_emb = F.normalize(dense.flatten(2).mean(-1), dim=-1)
@@ -214,6 +243,13 @@ def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: b
     if position:  # each described object against the nine phrases, its own cell the answer
         target = torch.tensor(batch.described_cells, dtype=torch.long)
         losses["position"] = F.cross_entropy(scale * desc_emb @ position_text.T, target)
+    if relation:  # each example's object against its four relation sentences to one landmark
+        if relation_text is None:
+            losses["relation"] = scale.new_zeros(())
+        else:
+            rel_emb = F.normalize(region_embeddings(dense, batch.labels, batch.related), dim=-1)
+            logits = torch.einsum("ne,nke->nk", rel_emb, relation_text.view(len(rel_emb), 4, -1))
+            losses["relation"] = F.cross_entropy(scale * logits, torch.tensor(batch.relation_answers, dtype=torch.long))
     ref_emb = F.normalize(region_embeddings(dense, batch.labels, batch.referred), dim=-1)
     ref_text = text[nc + nd:]
     per_scene, start = [], 0
@@ -232,10 +268,12 @@ def batch_losses(clip: torch.nn.Module, batch: Batch, loss_fn: ClipLoss, bf16: b
 def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: int = 224, batch_size: int = 32) -> dict[str, float]:
     """Accuracy on held-out scenes' objects, each as its mask-pooled dense embedding:
     colour among the 10 colours ("a red object"), category among the catalogue ("a mug"), the
-    grid cell among the nine position phrases ("an object on the left"), and the referred
-    object among its scene's objects for a unique referring expression; with the chance level
-    of each (uniform for colour, category and position, 1/objects for referring) and, for
-    position, the share of the commonest cell (objects sit in the middle more often)."""
+    grid cell among the nine position phrases ("an object on the left"), the relation to each
+    landmark the relation template could name among its four sentences ("the mug to the left of
+    the bowl", ...), and the referred object among its scene's objects for a unique referring
+    expression; with the chance level of each (uniform for colour, category, position and
+    relation, 1/objects for referring) and, for position, the share of the commonest cell
+    (objects sit in the middle more often)."""
     was_training = clip.training
     clip.eval()
     colours = list(COLOURS)
@@ -244,7 +282,8 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
     name_text = encode_text(clip, [f"a {n}" for n in names])
     position_text = encode_text(clip, POSITION_TEXTS)
     rng = np.random.default_rng(12345)
-    hits = {"colour": [], "category": [], "position": [], "referring": []}
+    hits = {"colour": [], "category": [], "position": [], "relation": [], "referring": []}
+    relation_text: dict[tuple[str, str], torch.Tensor] = {}  # (object name, landmark name) -> (4, E)
     cells_seen = []
     chance_ref = []
     for i in range(0, len(scenes), batch_size):
@@ -268,12 +307,19 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
                     t = encode_text(clip, [expr])[0]
                     hits["referring"].append(objs[int((emb @ t).argmax())] == k)
                     chance_ref.append(1.0 / len(objs))
+            for obj, landmark, answer in relation_pairs(s, present):
+                key = (s.referents[obj].name, s.referents[landmark].name)
+                if key not in relation_text:
+                    relation_text[key] = encode_text(clip, relation_texts(s, obj, landmark))
+                hits["relation"].append(int((relation_text[key] @ emb[objs.index(obj)]).argmax()) == answer)
     clip.train(was_training)
     return {
         "colour_accuracy": float(np.mean(hits["colour"])), "colour_chance": 1.0 / len(colours),
         "category_accuracy": float(np.mean(hits["category"])), "category_chance": 1.0 / len(names),
         "position_accuracy": float(np.mean(hits["position"])), "position_chance": 1.0 / len(CELLS),
         "position_commonest": max(cells_seen.count(c) for c in CELLS) / len(cells_seen),
+        "relation_accuracy": float(np.mean(hits["relation"])) if hits["relation"] else float("nan"),
+        "relation_chance": 0.25, "relation_pairs": len(hits["relation"]),
         "referring_accuracy": float(np.mean(hits["referring"])) if hits["referring"] else float("nan"),
         "referring_chance": float(np.mean(chance_ref)) if chance_ref else float("nan"),
         "objects": len(hits["colour"]), "expressions": len(hits["referring"]),
@@ -285,6 +331,8 @@ def format_zero_shot(name: str, z: dict[str, float]) -> str:
             f"category {100 * z['category_accuracy']:.1f}% (chance {100 * z['category_chance']:.1f}%), "
             + (f"position {100 * z['position_accuracy']:.1f}% (chance {100 * z['position_chance']:.1f}%, "
                f"commonest cell {100 * z['position_commonest']:.1f}%), " if "position_accuracy" in z else "")
+            + (f"relation {100 * z['relation_accuracy']:.1f}% (chance 25.0%, {z['relation_pairs']} pairs), "
+               if "relation_accuracy" in z else "")
             + f"referring {100 * z['referring_accuracy']:.1f}% (chance {100 * z['referring_chance']:.1f}%) "
             f"on {z['objects']} held-out objects / {z['expressions']} expressions")
 
@@ -338,11 +386,15 @@ def pretrain(cfg: PretrainConfig, out: str | Path, recipe: dict[str, Any] | None
             order, pos = order_rng.permutation(len(train_scenes)), 0
         chunk = [train_scenes[i] for i in order[pos:pos + cfg.batch_size]]
         pos += cfg.batch_size
-        batch = make_batch(chunk, cfg.image_sizes[step % len(cfg.image_sizes)], np.random.default_rng([cfg.seed, 2, step]))
+        relation_rng = np.random.default_rng([cfg.seed, 3, step]) if cfg.relation_weight > 0 else None
+        batch = make_batch(chunk, cfg.image_sizes[step % len(cfg.image_sizes)], np.random.default_rng([cfg.seed, 2, step]),
+                           relation_rng)
         losses = batch_losses(clip, batch, loss_fn, cfg.bf16, position=cfg.position_weight > 0)
         total = sum(w * losses[k] for w, k in zip(cfg.loss_weights, ("caption", "description", "referring")))
         if cfg.position_weight > 0:
             total = total + cfg.position_weight * losses["position"]
+        if cfg.relation_weight > 0:
+            total = total + cfg.relation_weight * losses["relation"]
         if not torch.isfinite(total):
             raise FloatingPointError(f"pretraining loss is {total.item()} at step {step}; lower pretrain.lr")
         opt.zero_grad(set_to_none=True)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data.generation import map_scenes
-from ..sim.language import CELL_PHRASES, Referent, grid_cell, unique_expressions
+from ..sim.language import CELL_PHRASES, RELATIONS, Referent, grid_cell, unique_expressions
 from ..sim.scene import Camera, TabletopWorld
 
 PRETRAIN_STREAM = 7_310_241  # first element of every pretraining scene's seed sequence
@@ -126,3 +126,31 @@ def referring_expression(r: Referent, scene: PretrainScene, rng: np.random.Gener
     if not exprs:
         return None
     return exprs[int(rng.integers(len(exprs)))][0]
+
+
+RELATION_WORDS = list(RELATIONS)  # "to the left of", "to the right of", "behind", "in front of"
+
+
+def relation_pairs(scene: PretrainScene, present: set[int]) -> list[tuple[int, int, int]]:
+    """(object index, landmark index, relation index into RELATION_WORDS) for every pair that the
+    downstream relation template could name: the landmark unique by category in the scene and of
+    another category than the object, both visible, and one relation holding (the four exclude
+    each other; none holds within 12 px)."""
+    refs = [r for r in scene.referents if r.index + 1 in present]
+    names = [r.name for r in scene.referents]
+    out = []
+    for t in refs:
+        for lm in refs:
+            if lm.index == t.index or lm.name == t.name or names.count(lm.name) != 1:
+                continue
+            held = [k for k, rel in enumerate(RELATIONS.values()) if rel(t.centre, lm.centre)]
+            if len(held) == 1:
+                out.append((t.index, lm.index, held[0]))
+    return out
+
+
+def relation_texts(scene: PretrainScene, obj: int, landmark: int) -> list[str]:
+    """The downstream template under each of the four relations: "the mug to the left of the
+    bowl", "the mug to the right of the bowl", ...; they differ only in the relation words."""
+    t, lm = scene.referents[obj], scene.referents[landmark]
+    return [f"the {t.name} {word} the {lm.name}" for word in RELATION_WORDS]
