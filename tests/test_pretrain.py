@@ -76,6 +76,7 @@ def test_the_relation_term_is_trained_when_weighted(tmp_path, smoke_weights):
     assert rec["sha256"] != smoke_weights[1]["a"]["sha256"]
     z = rec["zero_shot"]
     assert z["relation_chance"] == 0.25 and z["relation_pairs"] > 0 and 0 <= z["relation_accuracy"] <= 1
+    assert 0.25 <= z["relation_commonest"] <= 1
 
 
 def test_relation_pairs_follow_the_relation_template():

@@ -272,8 +272,8 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
     landmark the relation template could name among its four sentences ("the mug to the left of
     the bowl", ...), and the referred object among its scene's objects for a unique referring
     expression; with the chance level of each (uniform for colour, category, position and
-    relation, 1/objects for referring) and, for position, the share of the commonest cell
-    (objects sit in the middle more often)."""
+    relation, 1/objects for referring) and, for position and relation, the share of the commonest
+    answer (objects sit in the middle more often; a landmark is more often beside than behind)."""
     was_training = clip.training
     clip.eval()
     colours = list(COLOURS)
@@ -284,7 +284,7 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
     rng = np.random.default_rng(12345)
     hits = {"colour": [], "category": [], "position": [], "relation": [], "referring": []}
     relation_text: dict[tuple[str, str], torch.Tensor] = {}  # (object name, landmark name) -> (4, E)
-    cells_seen = []
+    cells_seen, relations_seen = [], []
     chance_ref = []
     for i in range(0, len(scenes), batch_size):
         chunk = scenes[i:i + batch_size]
@@ -312,6 +312,7 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
                 if key not in relation_text:
                     relation_text[key] = encode_text(clip, relation_texts(s, obj, landmark))
                 hits["relation"].append(int((relation_text[key] @ emb[objs.index(obj)]).argmax()) == answer)
+                relations_seen.append(answer)
     clip.train(was_training)
     return {
         "colour_accuracy": float(np.mean(hits["colour"])), "colour_chance": 1.0 / len(colours),
@@ -320,6 +321,7 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
         "position_commonest": max(cells_seen.count(c) for c in CELLS) / len(cells_seen),
         "relation_accuracy": float(np.mean(hits["relation"])) if hits["relation"] else float("nan"),
         "relation_chance": 0.25, "relation_pairs": len(hits["relation"]),
+        "relation_commonest": max(map(relations_seen.count, range(4))) / len(relations_seen) if relations_seen else float("nan"),
         "referring_accuracy": float(np.mean(hits["referring"])) if hits["referring"] else float("nan"),
         "referring_chance": float(np.mean(chance_ref)) if chance_ref else float("nan"),
         "objects": len(hits["colour"]), "expressions": len(hits["referring"]),
@@ -331,8 +333,8 @@ def format_zero_shot(name: str, z: dict[str, float]) -> str:
             f"category {100 * z['category_accuracy']:.1f}% (chance {100 * z['category_chance']:.1f}%), "
             + (f"position {100 * z['position_accuracy']:.1f}% (chance {100 * z['position_chance']:.1f}%, "
                f"commonest cell {100 * z['position_commonest']:.1f}%), " if "position_accuracy" in z else "")
-            + (f"relation {100 * z['relation_accuracy']:.1f}% (chance 25.0%, {z['relation_pairs']} pairs), "
-               if "relation_accuracy" in z else "")
+            + (f"relation {100 * z['relation_accuracy']:.1f}% (chance 25.0%, commonest relation "
+               f"{100 * z['relation_commonest']:.1f}%, {z['relation_pairs']} pairs), " if "relation_accuracy" in z else "")
             + f"referring {100 * z['referring_accuracy']:.1f}% (chance {100 * z['referring_chance']:.1f}%) "
             f"on {z['objects']} held-out objects / {z['expressions']} expressions")
 
