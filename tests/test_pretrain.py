@@ -93,7 +93,7 @@ def test_relation_pairs_follow_the_relation_template():
     scene = PretrainScene(0, "res", np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8), refs)
     pairs = relation_pairs(scene, {1, 2, 3, 4})
     assert (0, 2, 0) in pairs and (1, 2, 2) in pairs and (2, 0, 1) not in pairs  # no mug is a landmark: there are two
-    assert (3, 2, 0) not in pairs and (3, 2, 3) not in pairs and not [p for p in pairs if p[:2] == (3, 2)]
+    assert not [p for p in pairs if p[:2] == (3, 2)]  # banana and bowl within 12 px: no relation
     assert (0, 3, 0) in pairs and (2, 3, 0) not in pairs  # banana is unique; bowl-banana within 12 px: no relation
     assert relation_pairs(scene, {1, 2, 4}) == [p for p in pairs if 2 not in p[:2]]  # the bowl not visible
     assert relation_texts(scene, 0, 2) == ["the mug to the left of the bowl", "the mug to the right of the bowl",

@@ -273,7 +273,7 @@ def zero_shot_check(clip: torch.nn.Module, scenes: list[PretrainScene], size: in
     the bowl", ...), and the referred object among its scene's objects for a unique referring
     expression; with the chance level of each (uniform for colour, category, position and
     relation, 1/objects for referring) and, for position and relation, the share of the commonest
-    answer (objects sit in the middle more often; a landmark is more often beside than behind)."""
+    answer (objects sit in the middle more often, and the four relations are not equally common)."""
     was_training = clip.training
     clip.eval()
     colours = list(COLOURS)
