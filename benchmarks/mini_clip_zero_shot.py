@@ -3,9 +3,9 @@ scenes, and how far apart the text tower puts sentences that differ in one word 
 
 The zero-shot check is `groundgrasp.pretraining.loop.zero_shot_check` (colour, category, grid
 cell, relation to each nameable landmark and referred object of each held-out object, from its
-mask-pooled embedding) on the
-pretraining stream's scenes `--start` .. `--start + --count - 1` (by default the shipped
-recipe's 240 held-out scenes, which no recipe of 2,400 training scenes trained on).
+mask-pooled embedding) on the pretraining stream's scenes `--start` .. `--start + --count - 1`
+(by default the shipped recipe's 240 held-out scenes, which no recipe of 2,400 training scenes
+trained on).
 
 The text figures are mean cosine similarities of the final sentence embeddings between sentences
 that differ only in their position phrase ("the mug on the left" / "the mug on the right"), only
