@@ -236,11 +236,10 @@ def test_pretrain_entry_point_composes():
     # bf16=auto is the shipped file's bf16=true on a CPU with bf16 arithmetic, where it was made
     # (1.5 s a step; emulated bf16 takes 12x that), and fp32 elsewhere
     assert full.bf16 == "auto" and shipped["bf16"] is True
-    # position_weight and relation_weight came after the shipped file: their 0 (no such term) is its recipe
-    assert "position_weight" not in shipped and full.position_weight == 0.0
-    assert "relation_weight" not in shipped and full.relation_weight == 0.0
-    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == \
-        {**shipped, "bf16": "auto", "position_weight": 0.0, "relation_weight": 0.0}, \
+    # the shipped file was pretrained with the position and relation terms
+    assert shipped["position_weight"] == full.position_weight == 1.0
+    assert shipped["relation_weight"] == full.relation_weight == 1.0
+    assert {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(full).items()} == {**shipped, "bf16": "auto"}, \
         "conf/pretrain/mini.yaml is no longer the shipped file's recipe"
     with pytest.raises(ValueError, match="unknown pretraining option"):
         PretrainConfig.from_dict({"stepz": 3})

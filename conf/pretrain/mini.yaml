@@ -12,8 +12,8 @@ warmup_steps: 100
 grad_clip: 1.0
 image_sizes: [224, 160, 128]   # cycled per step: the quickstarts' sizes when it was made (ETOG 224 then, 160 since)
 loss_weights: [1.0, 1.0, 1.0]  # scene caption, object description, referring expression
-position_weight: 0.0           # the nine-way position term ("an object on the left", ...); the shipped file predates it
-relation_weight: 0.0           # the four-way relation term ("the mug to the left of the bowl", ...); the shipped file predates it
+position_weight: 1.0           # the nine-way position term ("an object on the left", ...); 0 for the file shipped until 2026-12-21
+relation_weight: 1.0           # the four-way relation term ("the mug to the left of the bowl", ...); 0 for the file shipped until 2026-12-21
 bf16: auto                     # bf16 where the CPU computes it (the shipped file: bf16), else fp32: emulated bf16 was 12x slower a step (AVX2)
 workers: 2
 threads: 2

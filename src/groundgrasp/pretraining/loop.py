@@ -7,11 +7,11 @@ tower downstream: the attention pool run densely (every position a query), then
 - the mean over positions, against the scene caption;
 - the mask-weighted mean over an object's positions, against a description of that object
   (all objects of the batch) and against a referring expression (the objects of its scene);
-- optionally (`position_weight`, 0 in the shipped recipe) the same object embedding classified
+- optionally (`position_weight`, 1.0 in the shipped recipe) the same object embedding classified
   among the nine position phrases ("an object on the left", ...): object descriptions and
   referring expressions rarely need a position word to tell their pair from the negatives, and
-  the shipped CLIP embeds "the mug on the left" and "the mug on the right" almost alike;
-- optionally (`relation_weight`, 0 in the shipped recipe) one object per scene classified among
+  a CLIP pretrained without this term (the file shipped until 2026-12-21) embeds "the mug on the left" and "the mug on the right" almost alike;
+- optionally (`relation_weight`, 1.0 in the shipped recipe) one object per scene classified among
   the four relation sentences to a landmark ("the mug to the left of / to the right of / behind /
   in front of the bowl"), the downstream relation template: with the position term, these are
   what the ETOG quickstart still grounds worst.
@@ -69,8 +69,8 @@ class PretrainConfig:
     grad_clip: float = 1.0
     image_sizes: tuple[int, ...] = (224, 160, 128)  # cycled per step: the downstream quickstarts' sizes
     loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)  # scene caption, object description, referring
-    position_weight: float = 0.0  # the nine-way position term (0: the shipped recipe, which predates it)
-    relation_weight: float = 0.0  # the four-way relation term (0: the shipped recipe, which predates it)
+    position_weight: float = 0.0  # the nine-way position term (0: none; conf/pretrain/mini.yaml, the shipped recipe: 1.0)
+    relation_weight: float = 0.0  # the four-way relation term (0: none; conf/pretrain/mini.yaml, the shipped recipe: 1.0)
     bf16: bool | str = "auto"  # bf16 autocast; "auto": only where the CPU computes bf16 (else fp32)
     workers: int = 2
     threads: int = 2
