@@ -4,9 +4,8 @@
 #   python src/train.py experiment=quickstart
 # On the mini CLIP pretrained here (backbone=mini, frozen; backbone.weights=null gives the same
 # architecture with random weights, for contrast) at 160 px, a 64-wide decoder, no dropout
-# (attention dropout doubles a CPU step and a short run does not overfit), bf16 autocast where
-# the CPU has bf16 arithmetic (else fp32: trainer.precision=auto),
-# channels-last, and a fixed number of steps with a cosine schedule over them: the same seed
+# (attention dropout doubles a CPU step and a short run does not overfit), fp32 on every machine
+# (trainer.precision=32-true, below), channels-last, and a fixed number of steps with a cosine schedule over them: the same seed
 # gives the same numbers on every rerun on one machine (other CPUs round differently).
 defaults:
   - override /backbone: mini
@@ -41,5 +40,9 @@ trainer:
   max_steps: 1800
   max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
-  precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
+  # fp32 everywhere, not `auto`: on a 2-core AMX Xeon, where auto picks bf16, fp32 was the faster
+  # at this size (0.20-0.21 s a step against 0.24-0.27 s, alternated runs; a whole run 542 s
+  # against 673-805 s in bf16; benchmarks/results/quickstart_pace_amx.json), and one precision on
+  # every CPU keeps a seed's numbers apart only by the kernels' rounding
+  precision: 32-true
 channels_last: true
