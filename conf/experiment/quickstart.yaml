@@ -5,8 +5,9 @@
 # On the mini CLIP pretrained here (backbone=mini, frozen; backbone.weights=null gives the same
 # architecture with random weights, for contrast) at 160 px, a 64-wide decoder, no dropout
 # (attention dropout doubles a CPU step and a short run does not overfit), fp32 on every machine
-# (trainer.precision=32-true, below), channels-last, and a fixed number of steps with a cosine schedule over them: the same seed
-# gives the same numbers on every rerun on one machine (other CPUs round differently).
+# (trainer.precision=32-true, below), channels-last, and a fixed number of steps with a cosine
+# schedule over them: the same seed gives the same numbers on every rerun on one machine (other
+# CPUs round differently).
 defaults:
   - override /backbone: mini
   - override /task: res
