@@ -42,7 +42,7 @@ trainer:
   max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
   # fp32 everywhere, not `auto`: on a 2-core AMX Xeon, where auto picks bf16, fp32 was the faster
-  # at this size (0.20-0.21 s a step against 0.24-0.27 s, alternated runs; a whole run 542 s
+  # at this size (0.20-0.21 s a step against 0.24-0.27 s, alternated runs; whole runs 542-623 s
   # against 673-805 s in bf16; benchmarks/results/quickstart_pace_amx.json), and one precision on
   # every CPU keeps a seed's numbers apart only by the kernels' rounding
   precision: 32-true
