@@ -27,3 +27,8 @@ channels_last: false   # convert the model and inputs to channels-last (faster c
 # stored in bf16 under bf16 training. Same model and distributions, not bit-identical to false (the
 # README's quickstart figures were measured with false).
 fast_training: false
+# Keep the frozen CLIP's sentence-independent image features (the image path up to the first fusion) per
+# image, up to this many MiB, and reuse them when an image comes again (its other sentences, later epochs,
+# each validation): the same numbers, less work (training/frame_cache.py). 0: off. Needs the image path
+# frozen (not backbone.finetune / batchnorm=train) and a dataset read from disk (not task=rga).
+frame_cache_mb: 0

@@ -47,3 +47,6 @@ trainer:
   # every CPU keeps a seed's numbers apart only by the kernels' rounding
   precision: 32-true
 channels_last: true
+# Reuse each image's frozen-CLIP features up to the first fusion (stem, layer1, layer2) after its first
+# sight: about a fifth of a step, the same numbers (training/frame_cache.py); 800 scenes take ~330 MiB
+frame_cache_mb: 512

@@ -213,6 +213,7 @@ class OCIDVLGDataset(Dataset):
             "grasp_maps": torch.from_numpy(maps),
             "sentence": str(item["question"]),
             "index": index,
+            "image_path": str(paths["rgb"]),  # also the frame cache's key
         }
         if self.with_depth:
             depth = read_depth(paths["depth"])
@@ -223,7 +224,6 @@ class OCIDVLGDataset(Dataset):
             out["orig_mask"] = torch.from_numpy(mask.astype(np.uint8))
             out["grasps"] = torch.from_numpy(rects)
             out["inverse_affine"] = torch.from_numpy(inverse)
-            out["image_path"] = str(paths["rgb"])
         return out
 
 

@@ -154,11 +154,11 @@ class ReferDataset(Dataset):
             "mask": torch.from_numpy(letterbox_mask(mask, self.image_size)).float()[None],
             "sentence": sent["sent"],
             "ref_id": s.ref_id,
+            "image_path": str(self.image_dir / info["file_name"]),  # also the frame cache's key
         }
         if not self.train:
             item["orig_mask"] = torch.from_numpy(mask)
             item["inverse_affine"] = torch.from_numpy(inverse)
-            item["image_path"] = str(self.image_dir / info["file_name"])
         return item
 
 

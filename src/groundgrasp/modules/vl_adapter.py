@@ -352,6 +352,17 @@ class AdaptedBackbone(nn.Module):
                     m.train()
         return self
 
+    def image_prefix_frozen_reason(self) -> str | None:
+        """Why `encode_image`'s output can change during training (None: it cannot, so it may be
+        cached per image: `frame_cache_mb`)."""
+        if self.finetune:
+            return "backbone.finetune=true trains the CLIP"
+        if self.batchnorm == "train":
+            return "backbone.batchnorm=train updates the CLIP's BatchNorm statistics"
+        if getattr(self.adapter, "visual_position_embedding", None) is not None:
+            return "the ViT's visual position embeddings train (backbone.train_position_embeddings)"
+        return None
+
     def persistent_backbone_buffers(self) -> list[str]:
         """CLIP tensors a checkpoint must carry: every one under full fine-tuning, else the
         BatchNorm statistics in the release's mode (none by default)."""

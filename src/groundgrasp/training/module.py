@@ -61,6 +61,7 @@ class GroundingTask(L.LightningModule):
         metrics: dict[str, Any] | None = None,
         channels_last: bool = False,
         fast_training: bool = False,
+        frame_cache_mb: float = 0,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -73,6 +74,7 @@ class GroundingTask(L.LightningModule):
             use_fast_training_kernels(self.model)
         if channels_last:  # faster convolutions on CPU (oneDNN) and GPU alike
             self.model.to(memory_format=torch.channels_last)
+        self.frame_cache = self._build_frame_cache(frame_cache_mb)
         self.optimizer_cfg = {"lr": 5e-5, "weight_decay": 0.01, **(optimizer or {})}
         self.scheduler_cfg = scheduler or {"name": "constant"}
         metrics = metrics or {}
@@ -82,6 +84,24 @@ class GroundingTask(L.LightningModule):
         # one metric set per test dataloader (split), made when the split is first seen
         self.test_metrics: dict[int, nn.ModuleDict] = {}
         self.test_results: dict[int, dict[str, float]] = {}
+
+    def _build_frame_cache(self, frame_cache_mb: float):
+        """The per-image cache of the frozen CLIP's sentence-independent features (training/
+        frame_cache.py), or None (frame_cache_mb=0)."""
+        if not frame_cache_mb:
+            return None
+        if frame_cache_mb < 0:
+            raise ValueError(f"frame_cache_mb must be >= 0 (0: no cache), got {frame_cache_mb}")
+        if self.model.task == "rga":
+            raise ValueError("frame_cache_mb applies to datasets read from disk (task=res, task=rgs); ETRG-B "
+                             "(task=rga) trains on frames the simulator renders anew: set frame_cache_mb=0")
+        why_not = self.model.backbone.image_prefix_frozen_reason()
+        if why_not:
+            raise ValueError(f"frame_cache_mb caches the frozen CLIP's image features, but {why_not}, "
+                             "so they change as it trains: set frame_cache_mb=0")
+        from .frame_cache import ImageFeatureCache
+
+        return ImageFeatureCache(int(frame_cache_mb * 2**20))
 
     def _make_metrics(self, cfg: dict[str, Any]) -> nn.ModuleDict:
         """"mask" (mIoU, oIoU, Prec@X) for every task; "grasp" (J@1, J@Any) for task rgs."""
@@ -116,7 +136,16 @@ class GroundingTask(L.LightningModule):
         image = batch["image"]
         if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
+        if self.frame_cache is not None and "image_path" in batch:
+            from ..models.base import FrameFeatures
+
+            features = self.frame_cache.features(batch["image_path"], image, self.model.backbone.encode_image)
+            return self.model(image, batch["tokens"], batch.get("depth"), frame=FrameFeatures(features))
         return self.model(image, batch["tokens"], batch.get("depth"))
+
+    def on_fit_end(self):
+        if self.frame_cache is not None:
+            print(self.frame_cache.summary(), flush=True)
 
     def training_step(self, batch, batch_idx):
         out = self(batch)

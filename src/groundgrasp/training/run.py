@@ -151,6 +151,7 @@ def build_module(cfg: DictConfig) -> GroundingTask:
         metrics=OmegaConf.to_container(cfg.task.metrics, resolve=True),
         channels_last=bool(cfg.get("channels_last", False)),
         fast_training=bool(cfg.get("fast_training", False)),
+        frame_cache_mb=float(cfg.get("frame_cache_mb", 0) or 0),
     )
 
 
