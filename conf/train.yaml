@@ -29,6 +29,6 @@ channels_last: false   # convert the model and inputs to channels-last (faster c
 fast_training: false
 # Keep the frozen CLIP's sentence-independent image features (the image path up to the first fusion) per
 # image, up to this many MiB, and reuse them when an image comes again (its other sentences, later epochs,
-# each validation): the same numbers, less work (training/frame_cache.py). 0: off. Needs the image path
-# frozen (not backbone.finetune / batchnorm=train) and a dataset read from disk (not task=rga).
+# each validation): the same numbers, less work (training/frame_cache.py). 0: off. Switched off, with a
+# warning, where the image path trains (backbone.finetune / batchnorm=train) or frames are new (task=rga).
 frame_cache_mb: 0

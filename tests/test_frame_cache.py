@@ -76,16 +76,26 @@ def test_cached_training_matches_uncached_exactly(task, synthetic_root, syntheti
 
 
 @pytest.mark.parametrize("override, named", [
-    ("backbone.finetune=true", "backbone.finetune"),
+    ("backbone.finetune=true", "backbone.finetune=true trains the CLIP"),
     ("backbone.batchnorm=train", "backbone.batchnorm=train"),
-    ("frame_cache_mb=-1", "frame_cache_mb must be >= 0"),
 ])
-def test_cache_is_refused_where_the_features_would_change(override, named, synthetic_root, tmp_path):
+def test_cache_is_off_with_a_warning_where_the_features_would_change(override, named, synthetic_root, tmp_path):
     overrides = [*tiny_train_overrides(synthetic_root, tmp_path), "frame_cache_mb=64", override]
-    with pytest.raises(ValueError, match=named):
-        build_module(compose(overrides))
+    with pytest.warns(UserWarning, match=f"frame_cache_mb=64 is off: {named}"):
+        module = build_module(compose(overrides))
+    assert module.frame_cache is None
 
 
-def test_cache_is_refused_for_simulator_frames(tmp_path):
-    with pytest.raises(ValueError, match="task=rga"):
-        build_module(compose(["task=rga", "backbone=tiny", "frame_cache_mb=64", f"paths.log_dir={tmp_path}"]))
+def test_cache_is_off_for_simulator_frames_and_refuses_a_negative_budget(synthetic_root, tmp_path):
+    with pytest.warns(UserWarning, match="task=rga"):
+        assert build_module(compose(["task=rga", "backbone=tiny", "frame_cache_mb=64", f"paths.log_dir={tmp_path}"])).frame_cache is None
+    with pytest.raises(ValueError, match="frame_cache_mb must be >= 0"):
+        build_module(compose([*tiny_train_overrides(synthetic_root, tmp_path), "frame_cache_mb=-1"]))
+
+
+def test_quickstart_with_the_clip_trainable_still_composes_and_builds():
+    # README's upper bound, `experiment=quickstart variant=full`: the cache steps aside
+    cfg = compose(["experiment=quickstart", "variant=full", "backbone.weights=null"])
+    assert cfg.frame_cache_mb > 0
+    with pytest.warns(UserWarning, match="finetune"):
+        assert build_module(cfg).frame_cache is None

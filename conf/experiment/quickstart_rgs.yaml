@@ -52,3 +52,6 @@ trainer:
   limit_val_batches: 4
   precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
 channels_last: true
+# Reuse each image's frozen-CLIP features up to the first fusion after its first sight (the depth branch
+# trains, so it runs every step): the same numbers, less work (training/frame_cache.py); ~60 MiB in bf16
+frame_cache_mb: 256

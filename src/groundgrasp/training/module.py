@@ -87,18 +87,25 @@ class GroundingTask(L.LightningModule):
 
     def _build_frame_cache(self, frame_cache_mb: float):
         """The per-image cache of the frozen CLIP's sentence-independent features (training/
-        frame_cache.py), or None (frame_cache_mb=0)."""
+        frame_cache.py), or None (frame_cache_mb=0, or where cached features would go stale: it
+        only saves time, so it is switched off there with a warning, e.g. for
+        `experiment=quickstart variant=full`)."""
         if not frame_cache_mb:
             return None
         if frame_cache_mb < 0:
             raise ValueError(f"frame_cache_mb must be >= 0 (0: no cache), got {frame_cache_mb}")
         if self.model.task == "rga":
-            raise ValueError("frame_cache_mb applies to datasets read from disk (task=res, task=rgs); ETRG-B "
-                             "(task=rga) trains on frames the simulator renders anew: set frame_cache_mb=0")
-        why_not = self.model.backbone.image_prefix_frozen_reason()
+            why_not = "ETRG-B (task=rga) trains on frames the simulator renders anew"
+        else:
+            why_not = self.model.backbone.image_prefix_frozen_reason()
+            if why_not:
+                why_not += ", so the features change as it trains"
         if why_not:
-            raise ValueError(f"frame_cache_mb caches the frozen CLIP's image features, but {why_not}, "
-                             "so they change as it trains: set frame_cache_mb=0")
+            import warnings
+
+            warnings.warn(f"frame_cache_mb={frame_cache_mb:g} is off: {why_not} (set frame_cache_mb=0 to silence this)",
+                          stacklevel=2)
+            return None
         from .frame_cache import ImageFeatureCache
 
         return ImageFeatureCache(int(frame_cache_mb * 2**20))
