@@ -5,8 +5,8 @@ and the blocks before the first fusion; `encode_image`) never sees the sentence 
 and the datasets read from disk (RefCOCO-style, OCID-VLG) letterbox each image the same way every
 time, without augmentation. So an image seen again (another sentence, another epoch, validation
 after validation) gives the same features: they are computed once and reused, and only the
-sentence-dependent rest of the model runs. On the ETOG quickstart that start is about a fifth of
-a training step.
+sentence-dependent rest of the model runs. On the ETOG quickstart that start is about a tenth of
+a training step (cached steps 0.91x, benchmarks/bench_training_frame_cache.py).
 
 The features of a batch's new images are computed together, as the model would compute them,
 and on the CPUs measured a convolution's output for one image does not depend on the others in

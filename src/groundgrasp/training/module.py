@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import warnings
 from typing import Any
 
 import lightning as L
@@ -16,7 +17,7 @@ from ..data.letterbox import unletterbox_maps  # noqa: F401  (re-exported: its o
 from ..factory import model_from_config
 from ..grasp import decode_grasps, decode_grasps_letterboxed
 from ..metrics import JacquardIndex, ReferringSegmentationMetrics
-from ..models.base import BACKBONE_PREFIX
+from ..models.base import BACKBONE_PREFIX, FrameFeatures
 from .schedules import build_scheduler
 
 
@@ -101,8 +102,6 @@ class GroundingTask(L.LightningModule):
             if why_not:
                 why_not += ", so the features change as it trains"
         if why_not:
-            import warnings
-
             warnings.warn(f"frame_cache_mb={frame_cache_mb:g} is off: {why_not} (set frame_cache_mb=0 to silence this)",
                           stacklevel=2)
             return None
@@ -144,8 +143,6 @@ class GroundingTask(L.LightningModule):
         if self.channels_last:
             image = image.contiguous(memory_format=torch.channels_last)
         if self.frame_cache is not None and "image_path" in batch:
-            from ..models.base import FrameFeatures
-
             features = self.frame_cache.features(batch["image_path"], image, self.model.backbone.encode_image)
             return self.model(image, batch["tokens"], batch.get("depth"), frame=FrameFeatures(features))
         return self.model(image, batch["tokens"], batch.get("depth"))
