@@ -5,6 +5,7 @@ import torch
 from conftest import compose, tiny_train_overrides
 from torch import nn
 
+from groundgrasp.modules.attention import Attention
 from groundgrasp.modules.fast_training import (
     FastDropout,
     FastDropoutAttention,
@@ -83,7 +84,7 @@ def test_swapped_kernels_keep_the_state_dict_and_the_outputs():
         before = plain(image, tokens).logits
     n = use_fast_training_kernels(plain)
     assert n > 0 and any(isinstance(m, FastDropout) for m in plain.modules())
-    assert not any(type(m) in (nn.Dropout, nn.MultiheadAttention) for m in plain.modules())
+    assert not any(type(m) in (nn.Dropout, nn.MultiheadAttention, Attention) for m in plain.modules())
     assert plain.projector.tap_matmul
     after = plain.state_dict()
     assert list(after) == list(reference) and all(torch.equal(after[k], reference[k]) for k in reference)

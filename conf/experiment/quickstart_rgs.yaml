@@ -42,6 +42,7 @@ task:
   monitor_mode: min
 data:
   batch_size: 8
+  decode_cache_mb: 128  # the 218 training frames read from disk once (92 MiB): an item 10 ms -> ~2 ms
   eval_batch_size: 32
   synthetic:
     scenes: 300

@@ -153,8 +153,10 @@ class OCIDVLGDataModule(_GroundingDataModule):
         with_depth: bool = True,
         synthetic: dict[str, Any] | None = None,
         seed: int = 0,
+        decode_cache_mb: float = 0,
     ):
         super().__init__(train_split, val_split, test_splits, batch_size, eval_batch_size, num_workers, seed, ["test"])
+        self.decode_cache_mb = decode_cache_mb
         self.root, self.version = Path(root), version
         self.image_size, self.context_length, self.with_depth = image_size, context_length, with_depth
         self.synthetic = dict(synthetic) if synthetic else None
@@ -180,4 +182,4 @@ class OCIDVLGDataModule(_GroundingDataModule):
         from .ocid_vlg import OCIDVLGDataset
 
         return OCIDVLGDataset(self.root, self.version, split, self.image_size, self.context_length, train=train,
-                              with_depth=self.with_depth)
+                              with_depth=self.with_depth, decode_cache_mb=self.decode_cache_mb if train else 0)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import ast
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +33,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..grasp import MAP_SIGMA, rectangles_from_corners, render_grasp_maps
-from .letterbox import letterbox_image, letterbox_mask, letterbox_matrix
+from .letterbox import letterbox_image, letterbox_matrix
 from .refer import DatasetError, read_image
 from .tokenizer import tokenize
 
@@ -107,12 +108,44 @@ def letterbox_grasp_maps(rects: np.ndarray, height: int, width: int, size: int) 
     return render_grasp_maps(framed, size, size, sigma=MAP_SIGMA * scale, opening_px=np.asarray(rects)[:, 3])
 
 
+def letterbox_instances(instances: np.ndarray, size: int) -> np.ndarray:
+    """Instance ids letterboxed by nearest neighbour, in their own dtype: `== id` on the result is
+    `letterbox_mask(full-size == id)` pixel for pixel (the same source pixel is sampled)."""
+    fwd, _ = letterbox_matrix(instances.shape[0], instances.shape[1], size)
+    return cv2.warpAffine(instances, fwd, (size, size), flags=cv2.INTER_NEAREST, borderValue=0)
+
+
+@dataclass
+class DecodedFrame:
+    """A frame as the model sees it, shared by all its sentences. Training keeps these in memory
+    up to `data.decode_cache_mb` (reading and letterboxing the three PNGs was ~8 of the ~10 ms of
+    an item, a seventh of an ETRG-A quickstart step); evaluation reads from disk, since it also needs
+    the full-size mask. With data loader workers each worker keeps its own."""
+
+    image: np.ndarray  # (3, S, S) float32, letterboxed and normalised
+    inverse: np.ndarray  # letterbox inverse affine
+    instances: np.ndarray  # (S, S) letterboxed instance ids
+    ids: frozenset[int]  # the ids present in the full-size mask
+    size: tuple[int, int]  # the original (h, w)
+    depth: np.ndarray | None  # (1, S, S) float32, normalised
+
+    @property
+    def nbytes(self) -> int:
+        return self.image.nbytes + self.instances.nbytes + (0 if self.depth is None else self.depth.nbytes)
+
+
 class OCIDVLGDataset(Dataset):
     """One item per sentence (OCID-VLG samples are sentences); rectangles kept in original pixels."""
 
     def __init__(self, root: str | Path, version: str = "multiple", split: str = "train", image_size: int = 416,
-                 context_length: int = 20, train: bool = False, with_depth: bool = True):
+                 context_length: int = 20, train: bool = False, with_depth: bool = True, decode_cache_mb: float = 0):
         self.root = Path(root)
+        if not decode_cache_mb >= 0:
+            raise DatasetError(f"data.decode_cache_mb must be >= 0 (0: off), got {decode_cache_mb!r}")
+        # training frames kept decoded and letterboxed, up to this budget (see DecodedFrame)
+        self.decode_cache_bytes = int(decode_cache_mb * 2**20) if train else 0
+        self._frames: dict[str, DecodedFrame] = {}
+        self._frames_bytes = 0
         if version not in VERSIONS:
             raise DatasetError(f"unknown OCID-VLG version {version!r}; choose one of {list(VERSIONS)}")
         if split not in SPLITS:
@@ -187,9 +220,8 @@ class OCIDVLGDataset(Dataset):
         img = img.strip()
         return {"rgb": base / "rgb" / img, "depth": base / "depth" / img, "mask": base / "seg_mask_instances_combi" / img}
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        item = self.samples[index]
-        where = f"OCID-VLG {self.version}/{self.split} sample {index} (question_index {item.get('question_index')})"
+    def _read_frame(self, index: int, where: str) -> tuple[DecodedFrame, np.ndarray]:
+        """Read and letterbox a sample's frame from disk: the frame, and its full-size instance ids."""
         paths = self.paths(index)
         rgb = read_image(paths["rgb"])
         h, w = rgb.shape[:2]
@@ -197,33 +229,51 @@ class OCIDVLGDataset(Dataset):
         if instances is None:
             raise DatasetError(f"{where}: instance mask {paths['mask']} is missing or unreadable")
         if instances.ndim == 3:
-            instances = instances[..., 0]
+            instances = np.ascontiguousarray(instances[..., 0])
         if instances.shape != (h, w):
             raise DatasetError(f"{where}: instance mask {paths['mask']} is {instances.shape[::-1]}, its RGB is {(w, h)}")
-        mask = instances == int(item["answer"])
-        if not mask.any():
-            raise DatasetError(f"{where}: the instance mask {paths['mask']} has no pixel with the referred id {item['answer']}")
-        rects = self.rectangles[index]
-        maps = letterbox_grasp_maps(rects, h, w, self.image_size)
         image, inverse = letterbox_image(rgb, self.image_size)
+        depth = None
+        if self.with_depth:
+            depth_m = read_depth(paths["depth"])
+            if depth_m.shape != (h, w):
+                raise DatasetError(f"{where}: depth {paths['depth']} is {depth_m.shape[::-1]}, its RGB {paths['rgb']} is {(w, h)}")
+            depth = normalise_depth(depth_m, self.image_size, where)
+        frame = DecodedFrame(image, inverse, letterbox_instances(instances, self.image_size),
+                             frozenset(np.unique(instances).tolist()), (h, w), depth)
+        return frame, instances
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = self.samples[index]
+        where = f"OCID-VLG {self.version}/{self.split} sample {index} (question_index {item.get('question_index')})"
+        key = str(self.paths(index)["rgb"])  # also the frame cache's key
+        frame = self._frames.get(key) if self.train else None
+        instances = None
+        if frame is None:
+            frame, instances = self._read_frame(index, where)
+            if self.train and self._frames_bytes + frame.nbytes <= self.decode_cache_bytes:
+                self._frames[key] = frame
+                self._frames_bytes += frame.nbytes
+        answer = int(item["answer"])
+        if answer not in frame.ids:
+            raise DatasetError(f"{where}: the instance mask {self.paths(index)['mask']} has no pixel with the referred id {item['answer']}")
+        h, w = frame.size
+        maps = letterbox_grasp_maps(self.rectangles[index], h, w, self.image_size)
         out = {
-            "image": torch.from_numpy(image),
+            "image": torch.from_numpy(frame.image.copy()),  # a copy: the cached frame stays as read
             "tokens": tokenize(str(item["question"]), self.context_length),
-            "mask": torch.from_numpy(letterbox_mask(mask, self.image_size)).float()[None],
+            "mask": torch.from_numpy(frame.instances == answer).float()[None],
             "grasp_maps": torch.from_numpy(maps),
             "sentence": str(item["question"]),
             "index": index,
-            "image_path": str(paths["rgb"]),  # also the frame cache's key
+            "image_path": key,
         }
-        if self.with_depth:
-            depth = read_depth(paths["depth"])
-            if depth.shape != (h, w):
-                raise DatasetError(f"{where}: depth {paths['depth']} is {depth.shape[::-1]}, its RGB {paths['rgb']} is {(w, h)}")
-            out["depth"] = torch.from_numpy(normalise_depth(depth, self.image_size, where))
+        if frame.depth is not None:
+            out["depth"] = torch.from_numpy(frame.depth.copy())
         if not self.train:
-            out["orig_mask"] = torch.from_numpy(mask.astype(np.uint8))
-            out["grasps"] = torch.from_numpy(rects)
-            out["inverse_affine"] = torch.from_numpy(inverse)
+            out["orig_mask"] = torch.from_numpy((instances == answer).astype(np.uint8))
+            out["grasps"] = torch.from_numpy(self.rectangles[index])
+            out["inverse_affine"] = torch.from_numpy(frame.inverse)
         return out
 
 

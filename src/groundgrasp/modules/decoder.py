@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .attention import Attention
 from .vl_adapter import BackboneShapes
 
 
@@ -82,8 +83,8 @@ class PixelWordsLayer(nn.Module):
 
     def __init__(self, dim: int, heads: int, ffn_dim: int, dropout: float, word_dim: int):
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, kdim=word_dim, vdim=word_dim, batch_first=True)
+        self.self_attn = Attention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = Attention(dim, heads, dropout=dropout, kdim=word_dim, vdim=word_dim, batch_first=True)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(True), nn.Dropout(dropout), nn.Linear(ffn_dim, dim))
         self.self_attn_norm = nn.LayerNorm(dim)
         self.cross_attn_norm = nn.LayerNorm(dim)

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .attention import Attention
 from .decoder import DynamicKernelProjector
 
 _SLICES = 65536  # mask resolution: 16-bit slices
@@ -62,8 +63,8 @@ class FastDropout(nn.Dropout):
         return fast_dropout(x, self.p)
 
 
-class FastDropoutAttention(nn.MultiheadAttention):
-    """nn.MultiheadAttention whose training-time attention dropout uses `fast_dropout` (batch-first
+class FastDropoutAttention(Attention):
+    """nn.MultiheadAttention (as `Attention`) whose training-time attention dropout uses `fast_dropout` (batch-first
     modules without bias_k / add_zero_attn; anything else is the parent's forward)."""
 
     def forward(self, query, key, value, key_padding_mask=None, need_weights=True, attn_mask=None,
@@ -112,7 +113,7 @@ def use_fast_training_kernels(model: nn.Module) -> int:
         if type(module) is nn.Dropout:
             module.__class__ = FastDropout
             n += 1
-        elif type(module) is nn.MultiheadAttention:
+        elif type(module) in (nn.MultiheadAttention, Attention):
             module.__class__ = FastDropoutAttention
             n += 1
         elif isinstance(module, DynamicKernelProjector):

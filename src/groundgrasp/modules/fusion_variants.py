@@ -32,6 +32,7 @@ import math
 import torch
 from torch import nn
 
+from .attention import Attention
 from .vl_adapter import VLAdapter, _scale_conv, init_like_release
 
 FUSION_CHOICES = ("vl_adapter", "none", "bridger", "pwam")
@@ -72,8 +73,8 @@ class Interactor(nn.Module):
 
     def __init__(self, dim: int, heads: int, ffn_dim: int = 128, dropout: float = 0.1):
         super().__init__()
-        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.self_attn = Attention(dim, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = Attention(dim, heads, dropout=dropout, batch_first=True)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, dim))
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.drop = nn.Dropout(dropout)
@@ -89,7 +90,7 @@ class MultiplicativeInteractor(nn.Module):
 
     def __init__(self, dim: int, heads: int, **_):
         super().__init__()
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attn = Attention(dim, heads, batch_first=True)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         return x * self.attn(x, m, m, need_weights=False)[0]

@@ -17,6 +17,7 @@ from torch import nn
 
 from ..backbones.frozen_clip import BackboneIdentity, load_clip
 from ..backbones.specs import BackboneSpec, get_backbone_spec
+from .attention import Attention, scaled_dot_product_attention
 
 
 @dataclass
@@ -54,7 +55,7 @@ class VLAdapterBlock(nn.Module):
 
     def __init__(self, dim: int = 64, heads: int = 4, ffn_dim: int = 128, dropout: float = 0.1):
         super().__init__()
-        self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.attn = Attention(dim, heads, dropout=dropout, batch_first=True)
         self.norm = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, dim))
         self.drop_attn = nn.Dropout(dropout)
@@ -215,7 +216,7 @@ def dense_attention_pool(pool: nn.Module, x: torch.Tensor, relu: bool = True) ->
     k = F.linear(tokens, pool.k_proj.weight, pool.k_proj.bias)
     v = F.linear(tokens, pool.v_proj.weight, pool.v_proj.bias)
     q, k, v = (z.view(b, h * w, heads, c // heads).transpose(1, 2) for z in (q, k, v))
-    out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, h * w, c)
+    out = scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, h * w, c)
     out = F.linear(out, pool.c_proj.weight, pool.c_proj.bias).transpose(1, 2).reshape(b, -1, h, w)
     return F.relu(out) if relu else out
 
