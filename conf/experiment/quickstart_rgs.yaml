@@ -11,8 +11,11 @@
 # for the first epochs of a short run). The referred object covers 0.7% of a frame: with the
 # release's unweighted losses a 450-step run predicts "no object" everywhere (test mIoU and J@1
 # 0.0), so the object's pixels weigh 50x in the mask BCE and in the grasp maps' L1
-# (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Four epochs of 225 batches, so
-# the last step is validated and can be the checkpoint that is tested. The depth encoder starts
+# (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Six epochs of 225 batches, so
+# the last step is validated and can be the checkpoint that is tested. 1,350 steps since
+# 2026-12-21 (900 before): a step became 0.6x (attention in fp32 where its bf16 CPU backward was
+# slow, modules/attention.py; the frames read from disk once, data.decode_cache_mb), and the
+# 1.5x steps fit in the same 10 minutes. The depth encoder starts
 # from random weights (no ImageNet download is attempted; none fits width 16).
 defaults:
   - override /backbone: mini
@@ -47,9 +50,9 @@ data:
   synthetic:
     scenes: 300
 trainer:
-  max_steps: 900
+  max_steps: 1350
   max_epochs: 1000        # never the bound: max_steps is
-  limit_train_batches: 225  # 4 epochs of 225 (of the 264 batches of 2,111 sentences): each validated
+  limit_train_batches: 225  # 6 epochs of 225 (of the 264 batches of 2,111 sentences): each validated
   limit_val_batches: 4
   precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
 channels_last: true

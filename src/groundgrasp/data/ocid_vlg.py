@@ -33,7 +33,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..grasp import MAP_SIGMA, rectangles_from_corners, render_grasp_maps
-from .letterbox import letterbox_image, letterbox_matrix
+from .letterbox import letterbox_image, letterbox_mask, letterbox_matrix
 from .refer import DatasetError, read_image
 from .tokenizer import tokenize
 
@@ -109,10 +109,28 @@ def letterbox_grasp_maps(rects: np.ndarray, height: int, width: int, size: int) 
 
 
 def letterbox_instances(instances: np.ndarray, size: int) -> np.ndarray:
-    """Instance ids letterboxed by nearest neighbour, in their own dtype: `== id` on the result is
-    `letterbox_mask(full-size == id)` pixel for pixel (the same source pixel is sampled)."""
+    """Instance ids letterboxed by nearest neighbour, in their own dtype: `instance_mask(result, id)`
+    is `letterbox_mask(full-size == id)` pixel for pixel (the same source pixel is sampled)."""
     fwd, _ = letterbox_matrix(instances.shape[0], instances.shape[1], size)
-    return cv2.warpAffine(instances, fwd, (size, size), flags=cv2.INTER_NEAREST, borderValue=0)
+
+    def warp(plane: np.ndarray) -> np.ndarray:  # single-channel uint8, as letterbox_mask warps
+        return cv2.warpAffine(plane, fwd, (size, size), flags=cv2.INTER_NEAREST, borderValue=0)
+
+    if instances.dtype == np.uint8:
+        return warp(instances)
+    # OpenCV's nearest-neighbour warp of 16-bit images samples other source pixels than its 8-bit
+    # one when upscaling (measured), so wider ids are warped byte by byte on the 8-bit path
+    ids = instances.astype(np.uint16)
+    return warp((ids >> 8).astype(np.uint8)).astype(np.uint16) << 8 | warp((ids & 0xFF).astype(np.uint8))
+
+
+def instance_mask(boxed: np.ndarray, instance_id: int, size: tuple[int, int]) -> np.ndarray:
+    """The (S, S) bool mask of one id in `letterbox_instances` output of an (h, w) frame. The padding
+    is filled with 0, so for id 0 (OCID's background) it is cut back to the frame's own pixels."""
+    mask = boxed == instance_id
+    if instance_id == 0:
+        mask &= letterbox_mask(np.ones(size, np.uint8), boxed.shape[0]).astype(bool)
+    return mask
 
 
 @dataclass
@@ -262,7 +280,7 @@ class OCIDVLGDataset(Dataset):
         out = {
             "image": torch.from_numpy(frame.image.copy()),  # a copy: the cached frame stays as read
             "tokens": tokenize(str(item["question"]), self.context_length),
-            "mask": torch.from_numpy(frame.instances == answer).float()[None],
+            "mask": torch.from_numpy(instance_mask(frame.instances, answer, frame.size)).float()[None],
             "grasp_maps": torch.from_numpy(maps),
             "sentence": str(item["question"]),
             "index": index,
