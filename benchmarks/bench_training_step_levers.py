@@ -10,11 +10,11 @@ bf16, with the config's threads.
 Part 2, whole training steps (the data loader's batches, forward, loss, backward, AdamW) of the
 quickstart's own module and data (`experiment=quickstart_rgs` by default), `--rounds` rounds of
 `--steps` steps per mode, in rotating order:
-- `quickstart`: as the quickstart now runs (bf16 autocast where the CPU has bf16, attention in
-  fp32 where gradients flow, the decoded-frame and image-feature caches on);
+- `bf16`: bf16 autocast, attention in fp32 where gradients flow, the decoded-frame and
+  image-feature caches as the config sets them (ETRG-A's quickstart on a CPU with bf16);
 - `bf16_attention`: the same with the attention kernel left in bf16 (before 2026-12-21);
 - `no_decode_cache`: the same with every frame read from disk again;
-- `fp32`: no autocast.
+- `fp32`: no autocast (the ETOG quickstart's precision).
 Caches are filled first (every training image read once), as after a run's first epoch.
 
     python benchmarks/bench_training_step_levers.py --out benchmarks/results/training_step_levers_rgs.json
@@ -138,7 +138,7 @@ def main() -> None:
         for batch in loader:
             image = batch["image"].contiguous(memory_format=torch.channels_last) if module.channels_last else batch["image"]
             caches[False].features(batch["image_path"], image, module.model.backbone.encode_image)
-    modes = ["quickstart", "bf16_attention", "no_decode_cache", "fp32"]
+    modes = ["bf16", "bf16_attention", "no_decode_cache", "fp32"]
     if frames is None:
         modes.remove("no_decode_cache")
     times: dict[str, list[float]] = {m: [] for m in modes}
@@ -154,7 +154,7 @@ def main() -> None:
         "attention_kernel": kernels,
         "step_s_median": {m: round(v, 4) for m, v in med.items()},
         "step_s_quartiles": {m: [round(q, 4) for q in statistics.quantiles(v, n=4)] for m, v in times.items()},
-        "over_quickstart": {m: round(v / med["quickstart"], 3) for m, v in med.items()},
+        "over_bf16": {m: round(v / med["bf16"], 3) for m, v in med.items()},
     }
     print("median step:", ", ".join(f"{m} {v:.3f} s" for m, v in med.items()))
     if a.out:

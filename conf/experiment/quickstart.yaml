@@ -41,10 +41,11 @@ trainer:
   max_steps: 1800
   max_epochs: 1000        # never the bound: max_steps is
   limit_val_batches: 12   # per-epoch validation on 384 sentences; the final test scores all of val
-  # fp32 everywhere, not `auto`: on a 2-core AMX Xeon, where auto picks bf16, fp32 was the faster
-  # at this size (0.20-0.21 s a step against 0.24-0.27 s, alternated runs; whole runs 542-623 s
-  # against 673-805 s in bf16; benchmarks/results/quickstart_pace_amx.json), and one precision on
-  # every CPU keeps a seed's numbers apart only by the kernels' rounding
+  # fp32 everywhere, not `auto`: one precision on every CPU keeps a seed's numbers apart only by the
+  # kernels' rounding, and the README's figures are fp32's. (Chosen when fp32 was also the faster on
+  # a 2-core AMX Xeon: 0.20-0.21 s a step against 0.24-0.27 s in bf16, quickstart_pace_amx.json;
+  # since attention is kept in fp32 under bf16 training, bf16 is the faster there, 0.231 s against
+  # 0.274 s, benchmarks/results/training_step_levers_etog.json: trainer.precision=bf16-mixed)
   precision: 32-true
 channels_last: true
 # Reuse each image's frozen-CLIP features up to the first fusion (stem, layer1, layer2) after its first

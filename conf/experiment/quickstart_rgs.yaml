@@ -13,7 +13,7 @@
 # 0.0), so the object's pixels weigh 50x in the mask BCE and in the grasp maps' L1
 # (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Six epochs of 225 batches, so
 # the last step is validated and can be the checkpoint that is tested. 1,350 steps since
-# 2026-12-21 (900 before): a step became 0.6x (attention in fp32 where its bf16 CPU backward was
+# 2026-12-21 (900 before): a bf16 step became about 0.6x (0.59 -> 0.37 s; attention in fp32 where its bf16 CPU backward was
 # slow, modules/attention.py; the frames read from disk once, data.decode_cache_mb), and the
 # 1.5x steps fit in the same 10 minutes. The depth encoder starts
 # from random weights (no ImageNet download is attempted; none fits width 16).
@@ -45,7 +45,7 @@ task:
   monitor_mode: min
 data:
   batch_size: 8
-  decode_cache_mb: 128  # the 218 training frames read from disk once (92 MiB): an item 10 ms -> ~2 ms
+  decode_cache_mb: 128  # the 218 training frames read from disk once (about 90 MiB): an item 10 ms -> ~2 ms
   eval_batch_size: 32
   synthetic:
     scenes: 300
