@@ -47,6 +47,36 @@ def batches(loader):
         yield from loader
 
 
+def quickstart_training(cfg):
+    """The config's training module (in train mode), its training loader and an AdamW over its
+    trainable parameters, as the benchmarks of a training step use them."""
+    from groundgrasp.training.run import build_datamodule, build_module
+
+    torch.manual_seed(0)
+    torch.set_num_threads(int(cfg.threads))
+    module = build_module(cfg)
+    module.train()
+    data = build_datamodule(cfg)
+    data.prepare_data()
+    data.setup("fit")
+    opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+    return module, data.train_dataloader(), opt
+
+
+def training_step(module, opt, stream, bf16: bool) -> float:
+    """One timed training step on the stream's next batch: forward (bf16 autocast or not), loss,
+    backward, AdamW."""
+    t0 = time.perf_counter()
+    batch = next(stream)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = module(batch)
+    loss = module.model.loss(out, batch)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--overrides", default="experiment=quickstart", help="space-separated Hydra overrides")
@@ -56,7 +86,7 @@ def main() -> None:
     a = ap.parse_args()
     warnings.filterwarnings("ignore")
 
-    from groundgrasp.training.run import build_datamodule, build_module, resolve_auto_precision
+    from groundgrasp.training.run import resolve_auto_precision
 
     overrides = a.overrides.split()
     cfg = compose(overrides)
@@ -64,16 +94,8 @@ def main() -> None:
     bf16 = str(cfg.trainer.precision).startswith("bf16")
     if not cfg.get("frame_cache_mb"):
         raise SystemExit(f"{a.overrides}: frame_cache_mb is 0 there; add frame_cache_mb=<MiB>")
-    torch.manual_seed(0)
-    torch.set_num_threads(int(cfg.threads))
-    module = build_module(cfg)
-    module.train()
-    data = build_datamodule(cfg)
-    data.prepare_data()
-    data.setup("fit")
-    loader = data.train_dataloader()
+    module, loader, opt = quickstart_training(cfg)
     cache = module.frame_cache
-    opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
     encode = module.model.backbone.encode_image
 
     t = time.perf_counter()
@@ -86,15 +108,7 @@ def main() -> None:
     stream = batches(loader)
 
     def step() -> float:
-        t0 = time.perf_counter()
-        batch = next(stream)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = module(batch)
-        loss = module.model.loss(out, batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return time.perf_counter() - t0
+        return training_step(module, opt, stream, bf16)
 
     times: dict[str, list[float]] = {"cached": [], "uncached": []}
     for _ in range(3):

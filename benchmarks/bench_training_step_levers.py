@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_training_frame_cache import batches, compose  # noqa: E402
+from bench_training_frame_cache import batches, compose, quickstart_training, training_step  # noqa: E402
 from machine import cpu_flags, cpu_model  # noqa: E402
 
 # (q, k) shapes of the quickstarts' attention calls at batch 8, 160 px (profiled): the decoder's
@@ -74,7 +74,6 @@ def main() -> None:
     warnings.filterwarnings("ignore")
 
     from groundgrasp.modules import attention
-    from groundgrasp.training.run import build_datamodule, build_module
 
     overrides = a.overrides.split()
     cfg = compose(overrides)
@@ -87,30 +86,15 @@ def main() -> None:
             for part in ("fwd_bwd", "fwd") for d in ("float32", "bfloat16")}
         print(name, kernels[name])
 
-    torch.manual_seed(0)
-    module = build_module(cfg)
-    module.train()
-    data = build_datamodule(cfg)
-    data.prepare_data()
-    data.setup("fit")
-    loader = data.train_dataloader()
+    module, loader, opt = quickstart_training(cfg)
     dataset = loader.dataset
     frames = getattr(dataset, "_frames", None)
     budget = getattr(dataset, "decode_cache_bytes", 0)
-    opt = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
     stream = batches(loader)
     fp32_wanted = attention._fp32_backward_wanted
 
     def step(bf16: bool) -> float:
-        t0 = time.perf_counter()
-        batch = next(stream)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = module(batch)
-        loss = module.model.loss(out, batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return time.perf_counter() - t0
+        return training_step(module, opt, stream, bf16)
 
     def run(mode: str) -> list[float]:
         attention._fp32_backward_wanted = (lambda *t: False) if mode == "bf16_attention" else fp32_wanted
