@@ -135,17 +135,18 @@ def main() -> None:
     results.update({"machine": {**machine(), "python": platform.python_version()}})  # the last writer's; each run has its own
     for row in rows:
         tag = f"@{a.tag}" if a.tag else ""
-        runs = [run_one(row, int(s), runs_dir, a.extra.split(), tag) for s in a.seeds.split(",")]
-        # merge with the row's earlier runs of other seeds (seeds may be run in several sessions)
-        if out_path.is_file():  # re-read: another benchmark may have written rows (or notes) meanwhile
-            results = {**json.loads(out_path.read_text()), "machine": results["machine"]}
-        earlier = [r for r in results["rows"].get(row + tag, {}).get("runs", []) if r["seed"] not in {x["seed"] for x in runs}]
-        runs = sorted(earlier + runs, key=lambda r: r["seed"])
-        results["rows"][row + tag] = {"runs": runs, "summary": summarise(row + tag, runs)}
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(results, indent=2))
-        os.replace(tmp, out_path)  # the results so far survive an interrupted benchmark
+        for seed in a.seeds.split(","):
+            run = run_one(row, int(seed), runs_dir, a.extra.split(), tag)
+            # merge with the row's earlier runs of other seeds (seeds may be run in several sessions)
+            if out_path.is_file():  # re-read: another benchmark may have written rows (or notes) meanwhile
+                results = {**json.loads(out_path.read_text()), "machine": results["machine"]}
+            earlier = [r for r in results["rows"].get(row + tag, {}).get("runs", []) if r["seed"] != run["seed"]]
+            runs = sorted([*earlier, run], key=lambda r: r["seed"])
+            results["rows"][row + tag] = {"runs": runs, "summary": summarise(row + tag, runs)}
+            out_path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out_path.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(results, indent=2))
+            os.replace(tmp, out_path)  # written after every seed: the runs so far survive an interrupted benchmark
         print(markdown({"rows": {row + tag: results["rows"][row + tag]}}), flush=True)
     print(markdown(results))
 
