@@ -136,9 +136,10 @@ def instance_mask(boxed: np.ndarray, instance_id: int, size: tuple[int, int]) ->
 @dataclass
 class DecodedFrame:
     """A frame as the model sees it, shared by all its sentences. Training keeps these in memory
-    up to `data.decode_cache_mb` (reading and letterboxing the three PNGs was ~8 of the ~10 ms of
-    an item, a seventh of an ETRG-A quickstart step); evaluation reads from disk, since it also needs
-    the full-size mask. With data loader workers each worker keeps its own."""
+    up to `data.decode_cache_mb` (reading the three PNGs was ~8 of the ~10 ms of an item: 0.11 s
+    of an ETRG-A quickstart's bf16 step of 0.49 s, benchmarks/bench_training_step_levers.py);
+    evaluation reads from disk, since it also needs the full-size mask. With data loader workers
+    each worker keeps its own."""
 
     image: np.ndarray  # (3, S, S) float32, letterboxed and normalised
     inverse: np.ndarray  # letterbox inverse affine

@@ -4,7 +4,7 @@ On CPUs, PyTorch's fused attention kernel (`scaled_dot_product_attention`, the o
 nn.MultiheadAttention takes with `need_weights=False`) runs forward + backward 3-9x slower in
 bf16 than in fp32 at this library's head widths (8-64), even on CPUs with AMX, while its forward
 alone is within 1.5x either way (`benchmarks/bench_training_step_levers.py`, 2-core AMX Xeon,
-batch 8: the decoder's 100-pixel x 20-word cross-attention, 8 heads of 8, 19.2 ms in bf16
+batch 8: the decoder's 100-pixel x 20-word cross-attention, 8 heads of 8, 17.9 ms in bf16
 against 2.2 ms in fp32). In an ETRG-A quickstart step under bf16 autocast those backwards were a
 quarter of the step. So where gradients flow, on a CPU, in bf16 or fp16, the attention here is
 computed in fp32 and its output cast back: the same dtype flows on, with fp32's rounding inside
