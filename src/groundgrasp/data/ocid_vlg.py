@@ -278,8 +278,9 @@ class OCIDVLGDataset(Dataset):
             raise DatasetError(f"{where}: the instance mask {self.paths(index)['mask']} has no pixel with the referred id {item['answer']}")
         h, w = frame.size
         maps = letterbox_grasp_maps(self.rectangles[index], h, w, self.image_size)
+        kept = self._frames.get(key) is frame  # a kept frame's arrays are copied: it stays as read
         out = {
-            "image": torch.from_numpy(frame.image.copy()),  # a copy: the cached frame stays as read
+            "image": torch.from_numpy(frame.image.copy() if kept else frame.image),
             "tokens": tokenize(str(item["question"]), self.context_length),
             "mask": torch.from_numpy(instance_mask(frame.instances, answer, frame.size)).float()[None],
             "grasp_maps": torch.from_numpy(maps),
@@ -288,7 +289,7 @@ class OCIDVLGDataset(Dataset):
             "image_path": key,
         }
         if frame.depth is not None:
-            out["depth"] = torch.from_numpy(frame.depth.copy())
+            out["depth"] = torch.from_numpy(frame.depth.copy() if kept else frame.depth)
         if not self.train:
             out["orig_mask"] = torch.from_numpy((instances == answer).astype(np.uint8))
             out["grasps"] = torch.from_numpy(self.rectangles[index])
