@@ -23,8 +23,10 @@ def test_quickstart_is_step_bounded_and_reproducible(experiment, synthetic_root,
     cfg = compose(_short(experiment, root, tmp_path, 6), output_dir=tmp_path / "a")
     assert cfg.backbone.name == "mini" and cfg.backbone.weights == "bundled"
     assert cfg.trainer.max_time is None and cfg.task.scheduler.get("time_budget_s") is None, "a wall-clock schedule is back"
-    # the ETOG quickstart runs fp32 on every CPU: its README figures are fp32's (README "CPUs, precision and time")
+    # the ETOG quickstart runs fp32 on every CPU: its README figures are fp32's (README "Two commands", "Precision")
     assert experiment != "quickstart" or cfg.trainer.precision == "32-true"
+    # ETRG-A tests the checkpoint of best validation J@1, as the release keeps its best_jindex_model
+    assert experiment != "quickstart_rgs" or (cfg.task.monitor, cfg.task.monitor_mode) == ("val/J@1", "max")
     assert cfg.frame_cache_mb > 0  # the frozen CLIP's image prefix is reused per image: the runs below use it
     runs = []
     for name in ("a", "b"):

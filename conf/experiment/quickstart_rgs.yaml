@@ -12,7 +12,9 @@
 # release's unweighted losses a 450-step run predicts "no object" everywhere (test mIoU and J@1
 # 0.0), so the object's pixels weigh 50x in the mask BCE and in the grasp maps' L1
 # (mask_pos_weight, grasp_pos_weight; README, "Grasp synthesis"). Six epochs of 225 batches, so
-# the last step is validated and can be the checkpoint that is tested. 1,350 steps since
+# the last step is validated and can be the checkpoint that is tested; the checkpoint tested is the
+# task's: the best validation J@1 (the release keeps its best_jindex_model the same way; until
+# 2026-12-22 this recipe kept the lowest validation loss instead). 1,350 steps since
 # 2026-12-21 (900 before): a bf16 step became about 0.6x (0.59 -> 0.37 s; attention in fp32 where its bf16 CPU backward was
 # slow, modules/attention.py; the frames read from disk once, data.decode_cache_mb), and the
 # 1.5x steps fit in the same 10 minutes. The depth encoder starts
@@ -41,8 +43,6 @@ task:
   scheduler:
     name: cosine
     warmup_steps: 100
-  monitor: val/loss       # J@1 ties at 0 for the first epochs of a short run; keep the lowest loss
-  monitor_mode: min
 data:
   batch_size: 8
   decode_cache_mb: 128  # the 218 training frames read from disk once (about 90 MiB): an item 10 ms -> ~2 ms
