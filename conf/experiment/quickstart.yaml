@@ -45,7 +45,8 @@ trainer:
   # kernels' rounding, and the README's figures are fp32's. (Chosen when fp32 was also the faster on
   # a 2-core AMX Xeon: 0.20-0.21 s a step against 0.24-0.27 s in bf16, quickstart_pace_amx.json;
   # since attention is kept in fp32 under bf16 training, bf16 is the faster there, 0.231 s against
-  # 0.274 s, benchmarks/results/training_step_levers_etog.json: trainer.precision=bf16-mixed)
+  # 0.274 s, benchmarks/results/training_step_levers_etog.json: trainer.precision=bf16-mixed, but
+  # it reached val mIoU 55.5 +- 1.0 against fp32's 56.6 +- 0.3 over seeds 0-2, so fp32 stays)
   precision: 32-true
 channels_last: true
 # Reuse each image's frozen-CLIP features up to the first fusion (stem, layer1, layer2) after its first
