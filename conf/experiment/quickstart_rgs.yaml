@@ -17,7 +17,8 @@
 # 2026-12-22 this recipe kept the lowest validation loss instead). 1,350 steps since
 # 2026-12-21 (900 before): a bf16 step became about 0.6x (0.59 -> 0.37 s; attention in fp32 where its bf16 CPU backward was
 # slow, modules/attention.py; the frames read from disk once, data.decode_cache_mb), and the
-# 1.5x steps fit in the same 10 minutes. The depth encoder starts
+# 1.5x steps fit in the same 10 minutes at the 2-core AMX Xeon's usual pace (7.1-8.2 min; 12.9 in its
+# slow period of 2026-12-22). The depth encoder starts
 # from random weights (no ImageNet download is attempted; none fits width 16).
 defaults:
   - override /backbone: mini
