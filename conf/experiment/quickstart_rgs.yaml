@@ -54,7 +54,10 @@ trainer:
   max_steps: 1350
   max_epochs: 1000        # never the bound: max_steps is
   limit_train_batches: 225  # 6 epochs of 225 (of the 264 batches of 2,111 sentences): each validated
-  limit_val_batches: 4
+  # every epoch validated on all 261 val sentences (9 batches; 128 until 2026-12-23): the checkpoint is picked by
+  # val J@1, whose sampling spread on 128 sentences (~4 points at J@1 0.3) was as large as an epoch's gain;
+  # the 133 more sentences cost ~7 s an epoch (fp32, a 2-core AVX2 EPYC)
+  limit_val_batches: 1.0
   precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
 channels_last: true
 # Reuse each image's frozen-CLIP features up to the first fusion after its first sight (the depth branch

@@ -1,0 +1,101 @@
+"""Which epoch's checkpoint each selection rule would test, and what it scores on the test split.
+
+For runs trained with every epoch's checkpoint kept (`callbacks.checkpoint.save_top_k=-1`), e.g.
+
+    python benchmarks/bench_quickstart.py --rows etrga_depth --seeds 0,1,2 --runs-dir logs/sel \
+        --tag sel --extra "callbacks.checkpoint.save_top_k=-1"
+    python benchmarks/checkpoint_selection.py logs/sel/etrga_depth@sel_seed* \
+        --out benchmarks/results/etrga_checkpoint_selection.json
+
+each `best-epoch*.ckpt` is evaluated (`src/eval.py`, the run's own experiment) on all of the val
+split and on the test split, and set beside the per-epoch validation the run logged
+(`csv/metrics.csv`, on the slice `trainer.limit_val_batches` gave it). The rules compared pick the
+first of tied epochs, as Lightning's checkpoint callback keeps. The size of the validation slice
+does not change what trains (two short runs with 1 and 3 validation batches ended with identical
+weights), so one training run serves every rule.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import cpu_flags, cpu_model  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RULES = {  # name: (per-epoch key, max or min)
+    "logged slice, val J@1": ("logged_val_J@1", "max"),
+    "logged slice, val loss": ("logged_val_loss", "min"),
+    "all of val, J@1": ("val_J@1", "max"),
+    "last epoch": ("epoch", "max"),
+    "test J@1 (oracle)": ("test_J@1", "max"),
+}
+
+
+def logged_validation(run: Path) -> dict[int, dict]:
+    (path,) = run.glob("csv/**/metrics.csv")
+    epochs = {}
+    for row in csv.DictReader(path.open()):
+        if row.get("val/J@1"):
+            epochs[int(row["epoch"])] = {"epoch": int(row["epoch"]), "step": int(row["step"]),
+                                         "logged_val_J@1": float(row["val/J@1"]), "logged_val_loss": float(row["val/loss"])}
+    return epochs
+
+
+def evaluate_epochs(run: Path, epochs: dict[int, dict]) -> None:
+    # the run's own command line (Hydra keeps it), less what only training reads
+    args = yaml.safe_load((run / ".hydra" / "overrides.yaml").read_text())
+    args = [a for a in args if a.split("=")[0] in ("experiment", "task.model.depth", "backbone.weights")]
+    for epoch, row in epochs.items():
+        ckpt = run / "checkpoints" / f"best-epoch{epoch:03d}.ckpt"
+        out = run / f"eval_best-epoch{epoch:03d}"
+        if not (out / "test_metrics.json").exists():
+            subprocess.run([sys.executable, str(ROOT / "src" / "eval.py"), *args, f"ckpt_path={ckpt}",
+                            "splits=[val,test]", f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
+        splits = json.loads((out / "test_metrics.json").read_text())["splits"]
+        row.update({f"val_{k}": v for k, v in splits["val"].items()})
+        row.update({f"test_{k}": v for k, v in splits["test"].items()})
+
+
+def pick(epochs: dict[int, dict], key: str, mode: str) -> int:
+    best = None
+    for e in sorted(epochs):
+        better = best is None or (epochs[e][key] > epochs[best][key] if mode == "max" else epochs[e][key] < epochs[best][key])
+        best = e if better else best
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    per_run = {}
+    for run in a.runs:
+        epochs = logged_validation(run)
+        evaluate_epochs(run, epochs)
+        per_run[run.name] = epochs
+    rules = {}
+    for name, (key, mode) in RULES.items():
+        picks = {run: pick(epochs, key, mode) for run, epochs in per_run.items()}
+        j1 = [per_run[run][e]["test_J@1"] * 100 for run, e in picks.items()]
+        rules[name] = {"epochs": picks, "test_J@1": j1, "mean": statistics.mean(j1),
+                       "sd": statistics.stdev(j1) if len(j1) > 1 else 0.0}
+        print(f"{name:24s} epochs {list(picks.values())} test J@1 {[round(x, 1) for x in j1]} "
+              f"mean {rules[name]['mean']:.1f} ± {rules[name]['sd']:.1f}")
+    if a.out:
+        a.out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags()},
+                                     "rules": rules, "per_epoch": per_run}, indent=1))
+        print("wrote", a.out)
+
+
+if __name__ == "__main__":
+    main()
