@@ -56,7 +56,7 @@ trainer:
   limit_train_batches: 225  # 6 epochs of 225 (of the 264 batches of 2,111 sentences): each validated
   # every epoch validated on all 261 val sentences (9 batches; 128 until 2026-12-23): the checkpoint is picked by
   # val J@1, whose sampling spread on 128 sentences (~4 points at J@1 0.3) was as large as an epoch's gain;
-  # the 133 more sentences cost ~7 s an epoch (fp32, a 2-core AVX2 EPYC)
+  # the 5 more batches of 32 cost ~14 s an epoch, ~80 s a run (2.9 s a batch in fp32 on a 2-core AVX2 EPYC)
   limit_val_batches: 1.0
   precision: auto        # bf16-mixed on a CPU with AMX / AVX-512 BF16 (or a GPU), else 32-true
 channels_last: true
