@@ -46,3 +46,20 @@ def test_quickstart_rga_runs_on_the_mini_clip():
     assert cfg.backbone.name == "mini" and cfg.backbone.weights == "bundled"
     assert cfg.task.online.twin_scenes == 0.5  # half the collection scenes laid out like the test scenes
     assert cfg.trainer.get("max_time") is None
+
+
+def test_validation_slice_does_not_change_what_trains(synthetic_ocid_root, tmp_path):
+    """The ETRG-A quickstart's checkpoint rule was compared by scoring one run's every epoch
+    (benchmarks/checkpoint_selection.py): that holds only if the validation slice leaves training alone."""
+    import torch
+
+    weights = []
+    for name, val_batches in (("a", 1), ("b", 2)):  # the small val split has 2 batches of 8
+        overrides = [o for o in _short("quickstart_rgs", synthetic_ocid_root, tmp_path, 6) if not o.startswith("trainer.limit_val")]
+        cfg = compose([*overrides, f"trainer.limit_val_batches={val_batches}", "trainer.limit_train_batches=2"],
+                      output_dir=tmp_path / name)
+        _, objects = train(cfg)
+        assert objects["trainer"].current_epoch == 3 and objects["trainer"].num_val_batches[0] == val_batches
+        weights.append(torch.load(tmp_path / name / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"])
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
