@@ -50,10 +50,15 @@ def logged_validation(run: Path) -> dict[int, dict]:
     return epochs
 
 
-def evaluate_epochs(run: Path, epochs: dict[int, dict]) -> None:
-    # the run's own command line (Hydra keeps it), less what only training reads
+def eval_overrides(run: Path) -> list[str]:
+    """The run's own command line (Hydra keeps it), less what only training reads: what
+    `src/eval.py` needs to rebuild the run's model and data."""
     args = yaml.safe_load((run / ".hydra" / "overrides.yaml").read_text())
-    args = [a for a in args if a.split("=")[0] in ("experiment", "task.model.depth", "backbone.weights")]
+    return [a for a in args if a.split("=")[0] in ("experiment", "task.model.depth", "backbone.weights")]
+
+
+def evaluate_epochs(run: Path, epochs: dict[int, dict]) -> None:
+    args = eval_overrides(run)
     for epoch, row in epochs.items():
         ckpt = run / "checkpoints" / f"best-epoch{epoch:03d}.ckpt"
         out = run / f"eval_best-epoch{epoch:03d}"

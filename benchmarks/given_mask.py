@@ -1,0 +1,70 @@
+"""ETRG-A's grasps given the referred object: test J@1 / J@Any with the grasps decoded only on the
+ground-truth mask, beside the same checkpoint's ordinary decoding.
+
+The issue's diagnostic for a missed grasp target: how much of the miss is grounding (which object)
+and how much the grasp maps themselves. Pass the checkpoints to score (one per run, e.g. the epoch
+the quickstart's rule tests):
+
+    python benchmarks/given_mask.py logs/sel/etrga_depth@sel_seed0/checkpoints/best-epoch005.ckpt ... \
+        --out benchmarks/results/etrga_given_mask.json
+
+Each is evaluated on the test split by `src/eval.py` with the run's own experiment, once as is and
+once with `task.metrics.grasps_within_gt_mask=true` (the quality map multiplied by the object's
+mask before the peaks are taken). An evaluation folder already written is reused
+(`eval_best-epochNNN/` from `checkpoint_selection.py` counts for the ordinary one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from checkpoint_selection import ROOT, eval_overrides  # noqa: E402
+from machine import cpu_flags, cpu_model  # noqa: E402
+
+MODES = {"as decoded": [], "given the object's mask": ["task.metrics.grasps_within_gt_mask=true"]}
+
+
+def test_split(ckpt: Path, extra: list[str], out: Path) -> dict:
+    """The checkpoint's test-split metrics, evaluated into `out` unless it holds them already."""
+    if not (out / "test_metrics.json").exists():
+        run = ckpt.parent.parent
+        subprocess.run([sys.executable, str(ROOT / "src" / "eval.py"), *eval_overrides(run), f"ckpt_path={ckpt}",
+                        "splits=[test]", *extra, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
+    return json.loads((out / "test_metrics.json").read_text())["splits"]["test"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoints", nargs="+", type=Path)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    per_ckpt, summary = {}, {}
+    for ckpt in a.checkpoints:
+        if not ckpt.is_file():
+            sys.exit(f"given_mask.py: no checkpoint at {ckpt}")
+        run, stem = ckpt.parent.parent, ckpt.stem
+        folders = {"as decoded": run / f"eval_{stem}", "given the object's mask": run / f"eval_given_mask_{stem}"}
+        per_ckpt[str(ckpt)] = {mode: test_split(ckpt, extra, folders[mode]) for mode, extra in MODES.items()}
+    for mode in MODES:
+        summary[mode] = {}
+        for metric in ("J@1", "J@Any", "mIoU"):
+            values = [m[mode][metric] * 100 for m in per_ckpt.values()]
+            summary[mode][metric] = {"values": values, "mean": statistics.mean(values),
+                                     "sd": statistics.stdev(values) if len(values) > 1 else 0.0}
+        s = summary[mode]
+        print(f"{mode:24s} test J@1 {[round(v, 1) for v in s['J@1']['values']]} mean {s['J@1']['mean']:.1f} ± {s['J@1']['sd']:.1f}"
+              f"   J@Any {s['J@Any']['mean']:.1f} ± {s['J@Any']['sd']:.1f}")
+    if a.out:
+        a.out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags()},
+                                     "summary": summary, "per_checkpoint": per_ckpt}, indent=1))
+        print("wrote", a.out)
+
+
+if __name__ == "__main__":
+    main()
