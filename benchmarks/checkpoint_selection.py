@@ -70,6 +70,18 @@ def evaluate_epochs(run: Path, epochs: dict[int, dict]) -> None:
         row.update({f"test_{k}": v for k, v in splits["test"].items()})
 
 
+def spread(values: list[float]) -> dict:
+    """Values with their mean and sample standard deviation (0 for one value)."""
+    return {"values": values, "mean": statistics.mean(values), "sd": statistics.stdev(values) if len(values) > 1 else 0.0}
+
+
+def write_result(path: Path, **payload) -> None:
+    """A results JSON: the command that made it and the CPU it ran on, then `payload`."""
+    path.write_text(json.dumps({"command": " ".join(sys.argv), "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags()},
+                                **payload}, indent=1))
+    print("wrote", path)
+
+
 def pick(epochs: dict[int, dict], key: str, mode: str) -> int:
     best = None
     for e in sorted(epochs):
@@ -92,14 +104,12 @@ def main() -> None:
     for name, (key, mode) in RULES.items():
         picks = {run: pick(epochs, key, mode) for run, epochs in per_run.items()}
         j1 = [per_run[run][e]["test_J@1"] * 100 for run, e in picks.items()]
-        rules[name] = {"epochs": picks, "test_J@1": j1, "mean": statistics.mean(j1),
-                       "sd": statistics.stdev(j1) if len(j1) > 1 else 0.0}
+        stats = spread(j1)
+        rules[name] = {"epochs": picks, "test_J@1": j1, "mean": stats["mean"], "sd": stats["sd"]}
         print(f"{name:24s} epochs {list(picks.values())} test J@1 {[round(x, 1) for x in j1]} "
-              f"mean {rules[name]['mean']:.1f} ± {rules[name]['sd']:.1f}")
+              f"mean {stats['mean']:.1f} ± {stats['sd']:.1f}")
     if a.out:
-        a.out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags()},
-                                     "rules": rules, "per_epoch": per_run}, indent=1))
-        print("wrote", a.out)
+        write_result(a.out, rules=rules, per_epoch=per_run)
 
 
 if __name__ == "__main__":

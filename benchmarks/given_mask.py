@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from checkpoint_selection import ROOT, eval_overrides  # noqa: E402
-from machine import cpu_flags, cpu_model  # noqa: E402
+from checkpoint_selection import ROOT, eval_overrides, spread, write_result  # noqa: E402
 
 MODES = {"as decoded": [], "given the object's mask": ["task.metrics.grasps_within_gt_mask=true"]}
 
@@ -54,16 +52,12 @@ def main() -> None:
     for mode in MODES:
         summary[mode] = {}
         for metric in ("J@1", "J@Any", "mIoU"):
-            values = [m[mode][metric] * 100 for m in per_ckpt.values()]
-            summary[mode][metric] = {"values": values, "mean": statistics.mean(values),
-                                     "sd": statistics.stdev(values) if len(values) > 1 else 0.0}
+            summary[mode][metric] = spread([m[mode][metric] * 100 for m in per_ckpt.values()])
         s = summary[mode]
         print(f"{mode:24s} test J@1 {[round(v, 1) for v in s['J@1']['values']]} mean {s['J@1']['mean']:.1f} ± {s['J@1']['sd']:.1f}"
               f"   J@Any {s['J@Any']['mean']:.1f} ± {s['J@Any']['sd']:.1f}")
     if a.out:
-        a.out.write_text(json.dumps({"command": " ".join(sys.argv), "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags()},
-                                     "summary": summary, "per_checkpoint": per_ckpt}, indent=1))
-        print("wrote", a.out)
+        write_result(a.out, summary=summary, per_checkpoint=per_ckpt)
 
 
 if __name__ == "__main__":
