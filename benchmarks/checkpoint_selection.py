@@ -57,14 +57,16 @@ def eval_overrides(run: Path) -> list[str]:
     return [a for a in args if a.split("=")[0] in ("experiment", "task.model.depth", "backbone.weights")]
 
 
-def evaluate_epochs(run: Path, epochs: dict[int, dict]) -> None:
+def evaluate_epochs(run: Path, epochs: dict[int, dict], extra: list[str] = (), tag: str = "") -> None:
+    """Every epoch's checkpoint on val and test, into `eval_[<tag>_]best-epochNNN/` (reused when
+    there already), with `extra` overrides for `src/eval.py` (a decoding option, say)."""
     args = eval_overrides(run)
     for epoch, row in epochs.items():
         ckpt = run / "checkpoints" / f"best-epoch{epoch:03d}.ckpt"
-        out = run / f"eval_best-epoch{epoch:03d}"
+        out = run / f"eval_{tag + '_' if tag else ''}best-epoch{epoch:03d}"
         if not (out / "test_metrics.json").exists():
-            subprocess.run([sys.executable, str(ROOT / "src" / "eval.py"), *args, f"ckpt_path={ckpt}",
-                            "splits=[val,test]", f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
+            subprocess.run([sys.executable, str(ROOT / "src" / "eval.py"), *args, f"ckpt_path={ckpt}", "splits=[val,test]",
+                            *extra, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
         splits = json.loads((out / "test_metrics.json").read_text())["splits"]
         row.update({f"val_{k}": v for k, v in splits["val"].items()})
         row.update({f"test_{k}": v for k, v in splits["test"].items()})
@@ -94,11 +96,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--extra", default="", help="overrides for src/eval.py, space-separated (e.g. "
+                    "task.metrics.grasps_on_predicted_mask=true); the logged-slice rules stay the run's own")
+    ap.add_argument("--tag", default="", help="names the evaluation folders of --extra: eval_<tag>_best-epochNNN/")
     a = ap.parse_args()
+    if a.extra and not a.tag:
+        ap.error("--extra needs a --tag, so its evaluations do not mix with the plain ones")
     per_run = {}
     for run in a.runs:
         epochs = logged_validation(run)
-        evaluate_epochs(run, epochs)
+        evaluate_epochs(run, epochs, a.extra.split(), a.tag)
         per_run[run.name] = epochs
     rules = {}
     for name, (key, mode) in RULES.items():

@@ -11,6 +11,7 @@ device: cpu
 threads: null
 threshold: 0.35
 top_k: 5
+grasps_on_predicted_mask: false  # ETRG-A: rank grasps by quality x the mask's probability (false: the release's decoding)
 host: 127.0.0.1
 port: 7860
 share: false         # true: a public gradio.live link

@@ -15,6 +15,7 @@ channels_last: false
 backend: torch       # torch, onnxruntime, openvino or aoti (a .onnx ckpt runs on onnxruntime unless openvino; a .pt2 on aoti)
 threshold: 0.35      # mask probability threshold
 top_k: 5             # grasps per sentence (ETRG-A)
+grasps_on_predicted_mask: false  # ETRG-A: rank grasps by quality x the mask's probability (false: the release's decoding)
 device: cpu
 threads: null
 

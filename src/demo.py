@@ -24,7 +24,8 @@ def main(cfg: DictConfig) -> None:
         names = [str(n) for n in OmegaConf.to_container(cfg.names)] if cfg.names is not None else [Path(c.rstrip("/")).stem for c in ckpts]
         if len(names) != len(ckpts) or len(set(names)) != len(names):
             raise SystemExit(f"names={names} must give one distinct name per ckpt ({len(ckpts)} given)")
-        models = DemoModels(ckpts, names, weights=cfg.weights, device=cfg.device, threshold=cfg.threshold, top_k=cfg.top_k)
+        models = DemoModels(ckpts, names, weights=cfg.weights, device=cfg.device, threshold=cfg.threshold, top_k=cfg.top_k,
+                            grasps_on_predicted_mask=cfg.grasps_on_predicted_mask)
     examples = example_scenes(Path(cfg.examples_dir)) if cfg.examples and models is not None else []
     build_demo(models, examples).launch(
         server_name=cfg.host, server_port=int(cfg.port), share=bool(cfg.share))

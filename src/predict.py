@@ -33,7 +33,8 @@ def main(cfg: DictConfig) -> None:
     else:
         model = load_model(cfg.ckpt, weights=cfg.weights, device=cfg.device)  # a .onnx file loads on ONNX Runtime
     predictor = Predictor(model, threshold=cfg.threshold, top_k=cfg.top_k, precision=cfg.precision,
-                          channels_last=cfg.channels_last, backend=cfg.backend)
+                          channels_last=cfg.channels_last, backend=cfg.backend,
+                          grasps_on_predicted_mask=cfg.grasps_on_predicted_mask)
     preds = predictor(rgb, text, cfg.depth)
     preds = preds if isinstance(preds, list) else [preds]
     out = Path(cfg.out)

@@ -36,7 +36,7 @@ def main(cfg: DictConfig) -> None:
     for name, ckpt in zip(names, ckpts):
         model = load_model(ckpt, weights=cfg.weights, device=cfg.device)
         predictors[name] = Predictor(model, threshold=cfg.threshold, top_k=cfg.top_k, precision=cfg.precision,
-                                     channels_last=cfg.channels_last)
+                                     channels_last=cfg.channels_last, grasps_on_predicted_mask=cfg.grasps_on_predicted_mask)
     serve(predictors, host=cfg.host, port=int(cfg.port), limits=Limits(**OmegaConf.to_container(cfg.limits)),
           sources=dict(zip(names, ckpts)), graceful_s=float(cfg.graceful_s))
 

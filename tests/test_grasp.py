@@ -1,5 +1,7 @@
 """Grasp rectangles, training maps, decoding and the Jacquard index."""
 
+import types
+
 import numpy as np
 import pytest
 
@@ -170,3 +172,43 @@ def test_decoding_letterboxed_maps_equals_decoding_the_warped_back_maps(hw):
             assert (a.x, a.y, a.height) == (b.x, b.y, b.height)  # the same peaks
             assert a.score == pytest.approx(b.score, abs=1e-6)
             assert angle_difference(a.angle, b.angle) < 0.01 and abs(a.width - b.width) < 0.01
+
+
+def _two_object_scene():
+    """Letterboxed (4, 64, 64) grasp maps with a better grasp on object A (left) than on B (right);
+    the mask logits say B is the referred object; the ground truth says A."""
+    import torch
+
+    from groundgrasp.data.letterbox import letterbox_matrix
+
+    _, inverse = letterbox_matrix(64, 64, 64)
+    rects = np.array([[16.0, 32.0, 0.0, 20.0, 10.0], [48.0, 32.0, 45.0, 20.0, 10.0]])
+    maps = render_grasp_maps(rects, 64, 64)
+    maps[0, :, 32:] *= 0.8  # B's grasp is the weaker one
+    logits = torch.full((1, 1, 64, 64), -6.0)
+    logits[..., 36:60] = 6.0  # the model grounds B
+    gt = np.zeros((64, 64), np.uint8)
+    gt[:, 4:28] = 1
+    out = types.SimpleNamespace(logits=logits, grasp=torch.from_numpy(maps)[None])
+    batch = {"inverse_affine": torch.from_numpy(inverse)[None].float(), "orig_mask": [torch.from_numpy(gt)]}
+    return batch, out
+
+
+@pytest.mark.parametrize("option, x", [(None, 16.0), ("grasps_on_predicted_mask", 48.0), ("grasps_within_gt_mask", 16.0)])
+def test_the_top_grasp_follows_the_mask_the_decoding_is_asked_to_weigh(option, x):
+    from groundgrasp.training.module import GroundingTask
+
+    batch, out = _two_object_scene()
+    task = types.SimpleNamespace(metrics_cfg={option: True} if option else {},
+                                 decode_cfg={"threshold": 0.4, "min_distance": 2, "grasp_height": 20.0})
+    (grasps,) = GroundingTask.predicted_grasps(task, batch, out, top_n=1)
+    assert len(grasps) == 1 and grasps[0].x == pytest.approx(x, abs=1.0)
+    if option == "grasps_on_predicted_mask":
+        assert abs(angle_difference(grasps[0].angle, 45.0)) < 5  # B's own grasp, not A's read at B
+
+
+def test_both_mask_weightings_at_once_are_refused():
+    from groundgrasp.training.module import GroundingTask
+
+    with pytest.raises(ValueError, match="grasps_on_predicted_mask and task.metrics.grasps_within_gt_mask"):
+        GroundingTask(model={}, metrics={"grasps_on_predicted_mask": True, "grasps_within_gt_mask": True})

@@ -298,6 +298,25 @@ def test_predict_returns_typed_results_and_batches_sentences(etrg):
     assert np.isfinite(etrg.predict(rgb, "the mug", depth=holes).probability).all()
 
 
+def test_predictor_ranks_grasps_by_the_predicted_mask_when_asked(etrg, monkeypatch):
+    """The quality map is weighed by the sentence's own mask probability (clipped to [0, 1]) only
+    with grasps_on_predicted_mask=True; the weighing itself is tested in test_grasp.py."""
+    import groundgrasp.inference as inference
+    from groundgrasp.inference import Predictor
+
+    factors = []
+    real = inference.decode_grasps_letterboxed
+    monkeypatch.setattr(inference, "decode_grasps_letterboxed",
+                        lambda *a, quality_factor=None, **k: factors.append(quality_factor) or real(*a, quality_factor=quality_factor, **k))
+    rng = np.random.default_rng(1)
+    rgb, depth = rng.integers(0, 255, (90, 150, 3), dtype=np.uint8), rng.uniform(0.5, 1.0, (90, 150)).astype(np.float32)
+    plain = Predictor(etrg)(rgb, "the mug", depth)
+    on_mask = Predictor(etrg, grasps_on_predicted_mask=True)(rgb, "the mug", depth)
+    assert factors[0] is None
+    np.testing.assert_array_equal(factors[1], np.clip(on_mask.probability, 0, 1))
+    np.testing.assert_array_equal(plain.probability, on_mask.probability)
+
+
 def test_predict_command_writes_overlay_and_json(etrg, tmp_path):
     folder = etrg.save_pretrained(tmp_path / "etrg")
     rng = np.random.default_rng(0)

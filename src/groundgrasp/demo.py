@@ -54,11 +54,11 @@ class DemoModels:
     """The models shown: one AdapterSet when they share a CLIP, separate models otherwise."""
 
     def __init__(self, ckpts: list[str], names: list[str], weights: str | None = "auto", device: str = "cpu",
-                 threshold: float = 0.35, top_k: int = 5):
+                 threshold: float = 0.35, top_k: int = 5, grasps_on_predicted_mask: bool = False):
         from .hub.loading import load_model
         from .hub.multi import AdapterSet
 
-        self.threshold, self.top_k = threshold, top_k
+        self.threshold, self.top_k, self.grasps_on_predicted_mask = threshold, top_k, grasps_on_predicted_mask
         self.predictors: dict[str, Any] = {}  # one per model: its frame cache serves further questions
         self.models: dict[str, Any] = {}
         self.sources = dict(zip(names, ckpts))
@@ -77,7 +77,8 @@ class DemoModels:
         holder = self.models[name]
         model = holder.use(name) if hasattr(holder, "use") else holder
         if name not in self.predictors:
-            self.predictors[name] = Predictor(model, threshold=self.threshold, top_k=self.top_k)
+            self.predictors[name] = Predictor(model, threshold=self.threshold, top_k=self.top_k,
+                                              grasps_on_predicted_mask=self.grasps_on_predicted_mask)
         return self.predictors[name]
 
 

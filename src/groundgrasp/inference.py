@@ -138,8 +138,12 @@ class Predictor:
     """
 
     def __init__(self, model, threshold: float = 0.35, top_k: int = 5, precision: str = "fp32",
-                 channels_last: bool = False, compile: bool = False, frame_cache: int = 2, backend: str = "torch"):
-        """`frame_cache`: how many frames keep their sentence-independent features (the image
+                 channels_last: bool = False, compile: bool = False, frame_cache: int = 2, backend: str = "torch",
+                 grasps_on_predicted_mask: bool = False):
+        """`grasps_on_predicted_mask` (ETRG-A): rank grasps by their quality times the predicted
+        mask's probability, so they lie on the referred object (as `task.metrics.grasps_on_predicted_mask`
+        in evaluation); False: by quality alone, as the release decodes.
+        `frame_cache`: how many frames keep their sentence-independent features (the image
         path up to the first fusion, the depth branch), keyed by the pixels' hash: a further
         question about a frame already seen skips that work. 0 turns it off.
         `backend`: "torch", "onnxruntime", "openvino" or "aoti" (an exported model from
@@ -181,6 +185,7 @@ class Predictor:
         self._frames: collections.OrderedDict[bytes, tuple] = collections.OrderedDict()
         self.model = model.eval()
         self.threshold, self.top_k, self.precision = threshold, top_k, precision
+        self.grasps_on_predicted_mask = bool(grasps_on_predicted_mask)
         self.channels_last = channels_last
         if channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
@@ -337,7 +342,8 @@ class Predictor:
             else:
                 pred = Prediction(s, task, m[0], self.threshold)
                 if task == "rgs":
-                    pred.grasps = decode_grasps_letterboxed(g, inverse, (h, w), top_n=self.top_k)
+                    on_mask = np.clip(m[0], 0.0, 1.0) if self.grasps_on_predicted_mask else None  # cubic warps overshoot
+                    pred.grasps = decode_grasps_letterboxed(g, inverse, (h, w), top_n=self.top_k, quality_factor=on_mask)
             results.append(pred)
         return results
 

@@ -13,7 +13,10 @@ from torch import nn
 
 from .. import __version__
 from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity
-from ..data.letterbox import unletterbox_maps  # noqa: F401  (re-exported: its old home)
+from ..data.letterbox import (
+    unletterbox_maps,  # noqa: F401  (re-exported: its old home)
+    unletterbox_probs,
+)
 from ..factory import model_from_config
 from ..grasp import decode_grasps, decode_grasps_letterboxed
 from ..metrics import JacquardIndex, ReferringSegmentationMetrics
@@ -65,6 +68,9 @@ class GroundingTask(L.LightningModule):
         frame_cache_mb: float = 0,
     ):
         super().__init__()
+        if (metrics or {}).get("grasps_on_predicted_mask") and (metrics or {}).get("grasps_within_gt_mask"):
+            raise ValueError("task.metrics.grasps_on_predicted_mask and task.metrics.grasps_within_gt_mask both weigh the "
+                             "grasp quality map by a mask: set at most one of them to true")
         self.save_hyperparameters()
         self.model = model_from_config(model)
         self.channels_last = channels_last
@@ -176,26 +182,37 @@ class GroundingTask(L.LightningModule):
             return out
         probs = torch.sigmoid(out.logits.float())[:, 0]
         if "orig_mask" in batch:  # score on masks warped back to each image's original size
-            from ..data.letterbox import unletterbox_probs
-
             sizes = [m.shape for m in batch["orig_mask"]]
-            metrics["mask"].update(unletterbox_probs(probs, batch["inverse_affine"], sizes), batch["orig_mask"])
+            mask_probs = unletterbox_probs(probs, batch["inverse_affine"], sizes)
+            metrics["mask"].update(mask_probs, batch["orig_mask"])
             if "grasp" in metrics:
-                metrics["grasp"].update(self.predicted_grasps(batch, out, metrics["grasp"].any_of), batch["grasps"])
+                metrics["grasp"].update(self.predicted_grasps(batch, out, metrics["grasp"].any_of, mask_probs), batch["grasps"])
         else:
             metrics["mask"].update(probs, batch["mask"][:, 0])
         self.log(f"{stage}/loss", loss, batch_size=batch["image"].shape[0], sync_dist=True)
         return out
 
-    def predicted_grasps(self, batch, out, top_n: int) -> list[list]:
+    def predicted_grasps(self, batch, out, top_n: int, mask_probs: list[torch.Tensor] | None = None) -> list[list]:
         """Each sample's best `top_n` grasps, decoded in its original pixels (where the rectangles
-        are annotated), as GraspRectangle lists, best first."""
-        within_gt = self.metrics_cfg.get("grasps_within_gt_mask")  # a diagnostic: grounding given
+        are annotated), as GraspRectangle lists, best first.
+
+        `task.metrics.grasps_on_predicted_mask`: the quality map is multiplied by the predicted
+        mask's probability first (warped back the same way: `mask_probs`, computed here when not
+        given), so a grasp ranks by its quality and by how sure the model is that it lies on the
+        referred object. `grasps_within_gt_mask`: by the ground-truth mask instead (a diagnostic:
+        the grasp head's J@1 when grounding is given). Neither: the release's decoding."""
+        factors = [None] * len(batch["orig_mask"])
+        if self.metrics_cfg.get("grasps_within_gt_mask"):
+            factors = [gt.cpu().numpy() for gt in batch["orig_mask"]]
+        elif self.metrics_cfg.get("grasps_on_predicted_mask"):
+            if mask_probs is None:
+                mask_probs = unletterbox_probs(torch.sigmoid(out.logits.float())[:, 0], batch["inverse_affine"],
+                                               [m.shape for m in batch["orig_mask"]])
+            factors = [np.clip(p.cpu().numpy(), 0.0, 1.0) for p in mask_probs]  # cubic warps overshoot
         out_grasp = out.grasp.detach().float().cpu().numpy()
         inverses = batch["inverse_affine"].cpu().numpy()
-        return [decode_grasps_letterboxed(g, inv, tuple(gt.shape), top_n=top_n,
-                                          quality_factor=gt.cpu().numpy() if within_gt else None, **self.decode_cfg)
-                for g, inv, gt in zip(out_grasp, inverses, batch["orig_mask"])]
+        return [decode_grasps_letterboxed(g, inv, tuple(gt.shape), top_n=top_n, quality_factor=f, **self.decode_cfg)
+                for g, inv, gt, f in zip(out_grasp, inverses, batch["orig_mask"], factors)]
 
     def validation_step(self, batch, batch_idx):
         return self._eval_step(batch, self.val_metrics, "val")
