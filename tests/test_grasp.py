@@ -194,21 +194,16 @@ def _two_object_scene():
     return batch, out
 
 
-@pytest.mark.parametrize("option, x", [(None, 16.0), ("grasps_on_predicted_mask", 48.0), ("grasps_within_gt_mask", 16.0)])
-def test_the_top_grasp_follows_the_mask_the_decoding_is_asked_to_weigh(option, x):
+@pytest.mark.parametrize("options, x", [((), 16.0), (("grasps_on_predicted_mask",), 48.0), (("grasps_within_gt_mask",), 16.0),
+                                        (("grasps_on_predicted_mask", "grasps_within_gt_mask"), 16.0)])  # the diagnostic wins
+def test_the_top_grasp_follows_the_mask_the_decoding_is_asked_to_weigh(options, x):
     from groundgrasp.training.module import GroundingTask
 
     batch, out = _two_object_scene()
-    task = types.SimpleNamespace(metrics_cfg={option: True} if option else {},
+    task = types.SimpleNamespace(metrics_cfg=dict.fromkeys(options, True),
                                  decode_cfg={"threshold": 0.4, "min_distance": 2, "grasp_height": 20.0})
     (grasps,) = GroundingTask.predicted_grasps(task, batch, out, top_n=1)
     assert len(grasps) == 1 and grasps[0].x == pytest.approx(x, abs=1.0)
-    if option == "grasps_on_predicted_mask":
+    if options == ("grasps_on_predicted_mask",):
         assert abs(angle_difference(grasps[0].angle, 45.0)) < 5  # B's own grasp, not A's read at B
 
-
-def test_both_mask_weightings_at_once_are_refused():
-    from groundgrasp.training.module import GroundingTask
-
-    with pytest.raises(ValueError, match="grasps_on_predicted_mask and task.metrics.grasps_within_gt_mask"):
-        GroundingTask(model={}, metrics={"grasps_on_predicted_mask": True, "grasps_within_gt_mask": True})

@@ -29,6 +29,8 @@ def test_quickstart_is_step_bounded_and_reproducible(experiment, synthetic_root,
     assert experiment != "quickstart_rgs" or (cfg.task.monitor, cfg.task.monitor_mode) == ("val/J@1", "max")
     # ... validated on all of val every epoch: a 128-sentence J@1 is too noisy to pick by
     assert experiment != "quickstart_rgs" or compose([f"experiment={experiment}"]).trainer.limit_val_batches == 1.0
+    # ... and its grasps decoded on the object it grounds (the runs below take that path end to end)
+    assert experiment != "quickstart_rgs" or cfg.task.metrics.grasps_on_predicted_mask is True
     assert cfg.frame_cache_mb > 0  # the frozen CLIP's image prefix is reused per image: the runs below use it
     runs = []
     for name in ("a", "b"):

@@ -39,6 +39,11 @@ task:
     dim: 64
     decoder_ffn_dim: 64
     decoder_dropout: 0.0
+  metrics:
+    # grasps ranked by quality x the predicted mask's probability (the release: quality alone). Every
+    # epoch of the 6 fp32 EPYC runs rescored (benchmarks/checkpoint_selection.py --extra): test J@1
+    # 30.2 +- 0.6 with depth (29.9 +- 0.8 as the release decodes), 23.8 +- 9.8 w/o (21.9 +- 11.1)
+    grasps_on_predicted_mask: true
   optimizer:
     lr: 1.0e-3
   scheduler:

@@ -43,8 +43,8 @@ task:
     grasps_on_predicted_mask: false  # true: the quality map times the predicted mask's probability before the
                                      # peaks are taken (grasps rank by quality and by lying on the referred
                                      # object; false: the release's decoding)
-    grasps_within_gt_mask: false   # true: decode grasps only on the ground-truth object (a diagnostic:
-                                   # the grasp head's J@1 when grounding is given)
+    grasps_within_gt_mask: false   # true: decode grasps only on the ground-truth object, whatever the above
+                                   # says (a diagnostic: the grasp head's J@1 when grounding is given)
   monitor: val/J@1
   monitor_mode: max
   visualise:

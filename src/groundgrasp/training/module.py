@@ -68,9 +68,6 @@ class GroundingTask(L.LightningModule):
         frame_cache_mb: float = 0,
     ):
         super().__init__()
-        if (metrics or {}).get("grasps_on_predicted_mask") and (metrics or {}).get("grasps_within_gt_mask"):
-            raise ValueError("task.metrics.grasps_on_predicted_mask and task.metrics.grasps_within_gt_mask both weigh the "
-                             "grasp quality map by a mask: set at most one of them to true")
         self.save_hyperparameters()
         self.model = model_from_config(model)
         self.channels_last = channels_last
@@ -199,8 +196,9 @@ class GroundingTask(L.LightningModule):
         `task.metrics.grasps_on_predicted_mask`: the quality map is multiplied by the predicted
         mask's probability first (warped back the same way: `mask_probs`, computed here when not
         given), so a grasp ranks by its quality and by how sure the model is that it lies on the
-        referred object. `grasps_within_gt_mask`: by the ground-truth mask instead (a diagnostic:
-        the grasp head's J@1 when grounding is given). Neither: the release's decoding."""
+        referred object. `grasps_within_gt_mask`: by the ground-truth mask instead, whatever the
+        other says (a diagnostic: the grasp head's J@1 when grounding is given). Neither: the
+        release's decoding."""
         factors = [None] * len(batch["orig_mask"])
         if self.metrics_cfg.get("grasps_within_gt_mask"):
             factors = [gt.cpu().numpy() for gt in batch["orig_mask"]]
