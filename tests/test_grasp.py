@@ -206,4 +206,3 @@ def test_the_top_grasp_follows_the_mask_the_decoding_is_asked_to_weigh(options, 
     assert len(grasps) == 1 and grasps[0].x == pytest.approx(x, abs=1.0)
     if options == ("grasps_on_predicted_mask",):
         assert abs(angle_difference(grasps[0].angle, 45.0)) < 5  # B's own grasp, not A's read at B
-
