@@ -11,7 +11,8 @@ device: cpu
 threads: null
 threshold: 0.35
 top_k: 5
-grasps_on_predicted_mask: false  # ETRG-A: rank grasps by quality x the mask's probability (false: the release's decoding)
+grasps_on_predicted_mask: null  # ETRG-A: rank grasps by quality x the mask's probability (true), by quality alone as
+                                # the release (false); null: as the checkpoint's run evaluated (false if it records nothing)
 host: 127.0.0.1
 port: 7860
 share: false         # true: a public gradio.live link

@@ -15,7 +15,8 @@ channels_last: false
 backend: torch       # torch, onnxruntime, openvino or aoti (a .onnx ckpt runs on onnxruntime unless openvino; a .pt2 on aoti)
 threshold: 0.35      # mask probability threshold
 top_k: 5             # grasps per sentence (ETRG-A)
-grasps_on_predicted_mask: false  # ETRG-A: rank grasps by quality x the mask's probability (false: the release's decoding)
+grasps_on_predicted_mask: null  # ETRG-A: rank grasps by quality x the mask's probability (true), by quality alone as
+                                # the release (false); null: as the checkpoint's run evaluated (false if it records nothing)
 device: cpu
 threads: null
 

@@ -14,7 +14,8 @@ precision: fp32      # fp32 or bf16
 channels_last: false
 threshold: 0.35
 top_k: 5
-grasps_on_predicted_mask: false  # ETRG-A: rank grasps by quality x the mask's probability (false: the release's decoding)
+grasps_on_predicted_mask: null  # ETRG-A: rank grasps by quality x the mask's probability (true), by quality alone as
+                                # the release (false); null: as the checkpoint's run evaluated (false if it records nothing)
 host: 127.0.0.1      # loopback by default: put a reverse proxy in front to expose it
 port: 8000
 graceful_s: 30       # on SIGTERM, how long requests in flight may take to finish

@@ -268,9 +268,15 @@ def test_object_pixel_weights_scale_only_the_object_pixels():
 
 @pytest.mark.parametrize("depth", ["true", "false"])
 def test_rgs_trains_evaluates_and_saves_pictures(synthetic_ocid_root, tmp_path, depth):
+    from groundgrasp import from_pretrained
+    from groundgrasp.hub.artifact import CONFIG_NAME, export_checkpoint
+    from groundgrasp.hub.loading import load_model
+    from groundgrasp.inference import Predictor
     from groundgrasp.training.run import evaluate, train
 
-    cfg = compose(tiny_rgs_overrides(synthetic_ocid_root, tmp_path) + [f"task.model.depth={depth}"], output_dir=tmp_path / "run")
+    on_mask = depth == "false"  # one run of each decoding: the checkpoint records which
+    cfg = compose(tiny_rgs_overrides(synthetic_ocid_root, tmp_path)
+                  + [f"task.model.depth={depth}", f"task.metrics.grasps_on_predicted_mask={str(on_mask).lower()}"], output_dir=tmp_path / "run")
     metrics, objects = train(cfg)
     for k in ("val/J@1", "val/J@Any", "val/mIoU", "test/test/J@1", "test/val/J@Any"):
         assert k in metrics and 0.0 <= metrics[k] <= 1.0
@@ -286,3 +292,10 @@ def test_rgs_trains_evaluates_and_saves_pictures(synthetic_ocid_root, tmp_path, 
     assert set(results) == {"val", "test"} and "J@1" in results["test"]
     saved = json.loads((tmp_path / "eval" / "test_metrics.json").read_text())
     assert saved["splits"]["test"]["J@Any"] == pytest.approx(results["test"]["J@Any"])
+    # predict ranks grasps as the run evaluated them, from the checkpoint and from its artifact
+    recorded = {"grasps_on_predicted_mask": on_mask}
+    assert load_model(ckpt).recorded_decoding == recorded and Predictor(load_model(ckpt)).grasps_on_predicted_mask == on_mask
+    artifact = export_checkpoint(ckpt, tmp_path / "artifact")
+    assert json.loads((artifact / CONFIG_NAME).read_text())["decoding"] == recorded
+    assert ("times the predicted mask" in (artifact / "README.md").read_text()) == on_mask
+    assert Predictor(from_pretrained(artifact)).grasps_on_predicted_mask == on_mask

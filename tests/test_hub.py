@@ -148,6 +148,19 @@ def test_bad_artifacts_are_refused_with_the_file_named(etog, tmp_path):
     with pytest.raises(ArtifactError, match="format_version 99"):
         from_pretrained(variant("newer", newer))
 
+    def decoding(value):
+        def edit(d):
+            c = json.loads((d / CONFIG_NAME).read_text())
+            c["decoding"] = value
+            (d / CONFIG_NAME).write_text(json.dumps(c))
+        return edit
+
+    for name, value, match in (("decoding_str", {"grasps_on_predicted_mask": "yes"}, "'grasps_on_predicted_mask'='yes'"),
+                               ("decoding_key", {"grasps_on_gt_mask": True}, "'grasps_on_gt_mask'"),
+                               ("decoding_list", [True], "must be an object")):
+        with pytest.raises(ArtifactError, match=f"{CONFIG_NAME}: 'decoding'.*{match}"):
+            from_pretrained(variant(name, decoding(value)))
+
     def reshaped(d):
         from safetensors.torch import load_file, save_file
 
@@ -315,6 +328,9 @@ def test_predictor_ranks_grasps_by_the_predicted_mask_when_asked(etrg, monkeypat
     assert factors[0] is None
     np.testing.assert_array_equal(factors[1], np.clip(on_mask.probability, 0, 1))
     np.testing.assert_array_equal(plain.probability, on_mask.probability)
+    # left unset, the option follows what the model's checkpoint or artifact records; said, it wins
+    monkeypatch.setattr(etrg, "recorded_decoding", {"grasps_on_predicted_mask": True}, raising=False)
+    assert Predictor(etrg).grasps_on_predicted_mask and not Predictor(etrg, grasps_on_predicted_mask=False).grasps_on_predicted_mask
 
 
 def test_predict_command_writes_overlay_and_json(etrg, tmp_path):

@@ -54,7 +54,7 @@ class DemoModels:
     """The models shown: one AdapterSet when they share a CLIP, separate models otherwise."""
 
     def __init__(self, ckpts: list[str], names: list[str], weights: str | None = "auto", device: str = "cpu",
-                 threshold: float = 0.35, top_k: int = 5, grasps_on_predicted_mask: bool = False):
+                 threshold: float = 0.35, top_k: int = 5, grasps_on_predicted_mask: bool | None = None):
         from .hub.loading import load_model
         from .hub.multi import AdapterSet
 

@@ -139,10 +139,12 @@ class Predictor:
 
     def __init__(self, model, threshold: float = 0.35, top_k: int = 5, precision: str = "fp32",
                  channels_last: bool = False, compile: bool = False, frame_cache: int = 2, backend: str = "torch",
-                 grasps_on_predicted_mask: bool = False):
+                 grasps_on_predicted_mask: bool | None = None):
         """`grasps_on_predicted_mask` (ETRG-A): rank grasps by their quality times the predicted
         mask's probability, so they lie on the referred object (as `task.metrics.grasps_on_predicted_mask`
-        in evaluation); False: by quality alone, as the release decodes.
+        in evaluation); False: by quality alone, as the release decodes; None: as the model's
+        checkpoint or artifact records its run evaluated (`model.recorded_decoding`; False where
+        it records nothing: an exported model, an artifact from before the record).
         `frame_cache`: how many frames keep their sentence-independent features (the image
         path up to the first fusion, the depth branch), keyed by the pixels' hash: a further
         question about a frame already seen skips that work. 0 turns it off.
@@ -151,6 +153,8 @@ class Predictor:
         On "openvino", `precision` is OpenVINO's (bf16 where the CPU has AMX / AVX-512 BF16)."""
         from .onnx_export import OnnxModel, OpenVinoModel, _ExportedModel
 
+        if grasps_on_predicted_mask is None:  # read before an export below replaces the model
+            grasps_on_predicted_mask = (getattr(model, "recorded_decoding", None) or {}).get("grasps_on_predicted_mask", False)
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision={precision!r}: choose fp32 or bf16")
         if backend not in ("torch", "onnxruntime", "openvino", "aoti"):

@@ -12,6 +12,7 @@ nothing is half-loaded.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -53,6 +54,18 @@ class ArtifactInfo:
     metrics: dict[str, Any]
     dtype: str
     raw: dict[str, Any]
+    decoding: dict[str, Any] = dataclasses.field(default_factory=dict)  # how the run evaluated it (`decoding_record`)
+
+
+DECODING_OPTIONS = ("grasps_on_predicted_mask",)  # what `decoding` may record, each a bool
+
+
+def decoding_record(task: str, metrics: dict[str, Any] | None) -> dict[str, Any]:
+    """The decoding options a run evaluated with (its `task.metrics`), for `predict` to default to:
+    an ETRG-A quickstart checkpoint then ranks its grasps as its evaluation did."""
+    if task != "rgs":
+        return {}
+    return {"grasps_on_predicted_mask": bool((metrics or {}).get("grasps_on_predicted_mask", False))}
 
 
 # -- saving -------------------------------------------------------------------------------------
@@ -76,14 +89,17 @@ def save_artifact(
     dtype: str = "float32",
     source: str | None = None,
     notes: str | None = None,
+    decoding: dict[str, Any] | None = None,
 ) -> Path:
-    """Write `model` as an artifact folder (see `write_artifact`)."""
+    """Write `model` as an artifact folder (see `write_artifact`); `decoding` defaults to the one
+    the model was loaded with (`model.recorded_decoding`), if any."""
     return write_artifact(
         directory, artifact_tensors(model, dtype), task=model.task, model_class=type(model).__name__,
         model_config=model.config, identity=model.identity.to_dict(),
         backbone_buffers=model.backbone.persistent_backbone_buffers(),
         trainable_parameters=model.parameter_summary()["trainable"], metrics=metrics, dtype=dtype,
         source=source, notes=notes,
+        decoding=decoding if decoding is not None else getattr(model, "recorded_decoding", None),
     )
 
 
@@ -101,6 +117,7 @@ def write_artifact(
     dtype: str = "float32",
     source: str | None = None,
     notes: str | None = None,
+    decoding: dict[str, Any] | None = None,
 ) -> Path:
     """Write an artifact folder. It is staged next to its destination and renamed into place, so
     an interrupted save never leaves a half-written artifact (an existing one is replaced only
@@ -121,6 +138,7 @@ def write_artifact(
         "backbone_buffers": sorted(backbone_buffers),
         "dtype": dtype,
         "metrics": metrics or {},
+        "decoding": _checked_decoding(decoding or {}, "decoding"),
         "source": source,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "tensors": len(tensors),
@@ -180,6 +198,14 @@ def _fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v))
 
 
+def _decoding_lines(decoding: dict[str, Any]) -> list[str]:
+    if "grasps_on_predicted_mask" not in decoding:
+        return []
+    how = "times the predicted mask's probability" if decoding["grasps_on_predicted_mask"] else "alone, as the release decodes"
+    return [f"Evaluated with grasps ranked by quality {how}; `predict`, `serve` and `demo` rank them so too unless "
+            "`grasps_on_predicted_mask=` says otherwise.", ""]
+
+
 def model_card(config: dict[str, Any], weights_bytes: int, notes: str | None = None) -> str:
     ident = config["backbone_identity"]
     mc = config["model_config"]
@@ -209,6 +235,7 @@ def model_card(config: dict[str, Any], weights_bytes: int, notes: str | None = N
         f"- {config['parameters']:,} trainable parameters, {config['dtype']} tensors, "
         f"{weights_bytes / 2**20:.1f} MiB in {WEIGHTS_NAME}", "",
         "## Evaluation", "", *_format_metrics(config.get("metrics") or {}), "",
+        *_decoding_lines(config.get("decoding") or {}),
         f"Source: {config.get('source') or 'saved from a groundgrasp model'}; groundgrasp {config['groundgrasp_version']}, "
         f"created {config['created']}.", "",
     ]
@@ -247,6 +274,15 @@ def resolve_artifact(source: str | Path, revision: str | None = None) -> Path:
     raise ArtifactError(f"artifact {text!r} does not exist (expected a folder with {CONFIG_NAME} and {WEIGHTS_NAME}, or a hub id user/name)")
 
 
+def _checked_decoding(decoding: Any, where: str) -> dict[str, Any]:
+    if not isinstance(decoding, dict):
+        raise ArtifactError(f"{where}: 'decoding' must be an object of {DECODING_OPTIONS}, got {decoding!r}")
+    for k, v in decoding.items():
+        if k not in DECODING_OPTIONS or not isinstance(v, bool):
+            raise ArtifactError(f"{where}: 'decoding' field {k!r}={v!r}; it records only {DECODING_OPTIONS}, each true or false")
+    return dict(decoding)
+
+
 def read_artifact_info(directory: str | Path) -> ArtifactInfo:
     directory = Path(directory)
     missing = [n for n in (CONFIG_NAME, WEIGHTS_NAME) if not (directory / n).is_file()]
@@ -273,7 +309,9 @@ def read_artifact_info(directory: str | Path) -> ArtifactInfo:
     if raw["task"] not in MODELS:
         raise ArtifactError(f"{cfg_path}: task {raw['task']!r} is not one this groundgrasp knows ({sorted(MODELS)})")
     return ArtifactInfo(directory, raw["task"], raw["model_config"], BackboneIdentity.from_dict(raw["backbone_identity"]),
-                        tuple(raw.get("backbone_buffers", [])), raw.get("metrics") or {}, raw.get("dtype", "float32"), raw)
+                        tuple(raw.get("backbone_buffers", [])), raw.get("metrics") or {}, raw.get("dtype", "float32"), raw,
+                        # artifacts from before 2026-12-24 record none: they decode as the release does
+                        decoding=_checked_decoding(raw.get("decoding", {}), str(cfg_path)))
 
 
 def _read_header(path: Path) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -369,6 +407,7 @@ def from_pretrained(
     model, info = build_unloaded(source, weights, backbone, revision)
     load_tensors_into(model, info)
     model.artifact_info = info
+    model.recorded_decoding = info.decoding
     return model.to(device).eval()
 
 
@@ -404,6 +443,7 @@ def export_checkpoint(
         trainable_parameters=model.parameter_summary()["trainable"],
         metrics=metrics if metrics is not None else _run_metrics(ckpt_path), dtype=dtype,
         source=f"Lightning checkpoint {ckpt_path.name} (epoch {epoch}, step {step})",
+        decoding=model.recorded_decoding,
     )
 
 

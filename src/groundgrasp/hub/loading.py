@@ -8,7 +8,7 @@ import torch
 
 from ..checkpoint import CHECKPOINT_BACKBONE_PREFIX, META_KEY, check_identity, read_checkpoint
 from ..models.base import GroundingModel
-from .artifact import ArtifactError, from_pretrained
+from .artifact import ArtifactError, decoding_record, from_pretrained
 
 
 def load_model(source: str | Path, weights: str | None = "auto", device: str | torch.device = "cpu") -> GroundingModel:
@@ -50,4 +50,6 @@ def model_from_lightning_checkpoint(path: Path, weights: str | None, check_weigh
     missing = [k for k in result.missing_keys if not k.startswith(CHECKPOINT_BACKBONE_PREFIX.removeprefix("model."))]
     if missing or result.unexpected_keys:
         raise ArtifactError(f"{path}: missing {missing[:8]}, unexpected {result.unexpected_keys[:8]}")
+    # the decoding its run evaluated with (task.metrics, saved by Lightning as a hyperparameter)
+    model.recorded_decoding = decoding_record(model.task, (ckpt.get("hyper_parameters") or {}).get("metrics"))
     return model, ckpt

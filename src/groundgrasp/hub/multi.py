@@ -60,6 +60,7 @@ class AdapterSet:
                     "they cannot share one backbone"
                 )
         load_tensors_into(model, info)
+        model.artifact_info, model.recorded_decoding = info, info.decoding
         model = model.to(self.device).eval()
         buffers = {b for b in info.backbone_buffers}
         if buffers:  # loading wrote them into the shared CLIP: keep this adapter's copy

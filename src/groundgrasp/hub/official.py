@@ -521,7 +521,7 @@ def convert_official_checkpoint(
     weights, which the release trained on."""
     from ..backbones.frozen_clip import BackboneIdentity, clip_fingerprint
     from ..factory import create_model
-    from .artifact import artifact_tensors, write_artifact
+    from .artifact import artifact_tensors, decoding_record, write_artifact
 
     path = Path(path)
     release_sd = read_official_checkpoint(path)
@@ -543,6 +543,7 @@ def convert_official_checkpoint(
         backbone_buffers=model.backbone.persistent_backbone_buffers(),
         trainable_parameters=model.parameter_summary()["trainable"], metrics=metrics, dtype=dtype,
         source=f"official release checkpoint {path.name} ({conversion.architecture}), converted by groundgrasp",
+        decoding=decoding_record(model.task, None),  # the release ranks grasps by quality alone
         notes=f"Converted from {path.name}: {len(conversion.state_dict)} tensors kept, {len(conversion.dropped)} "
               "frozen CLIP tensors dropped. Metrics, if any, were supplied at conversion time.",
     )
