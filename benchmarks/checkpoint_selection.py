@@ -57,17 +57,32 @@ def eval_overrides(run: Path) -> list[str]:
     return [a for a in args if a.split("=")[0] in ("experiment", "task.model.depth", "backbone.weights")]
 
 
+def evaluated(out: Path, overrides: list[str], splits: list[str]) -> dict[str, dict]:
+    """{split: metrics} of `src/eval.py <overrides> splits=[...]`, run into the folder `out`. A folder
+    already there is reused only when the config it ran with (its `.hydra/config.yaml`) is the one
+    the overrides compose now, splits aside, and it holds every split asked for: an evaluation made
+    before a change of the experiment's config (its decoding, say) is made again, not reused."""
+    cmd = [sys.executable, str(ROOT / "src" / "eval.py"), *overrides, f"splits=[{','.join(splits)}]"]
+    metrics, ran_with = out / "test_metrics.json", out / ".hydra" / "config.yaml"
+    if metrics.is_file() and ran_with.is_file():
+        now = yaml.safe_load(subprocess.run([*cmd, "--cfg", "job"], cwd=ROOT, check=True, capture_output=True, text=True).stdout)
+        then = yaml.safe_load(ran_with.read_text())
+        have = json.loads(metrics.read_text())["splits"]
+        if {**now, "splits": None} == {**then, "splits": None} and set(splits) <= set(have):
+            return have
+        print(f"{out}: evaluated with another config or other splits; evaluating again", flush=True)
+    subprocess.run([*cmd, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
+    return json.loads(metrics.read_text())["splits"]
+
+
 def evaluate_epochs(run: Path, epochs: dict[int, dict], extra: list[str] = (), tag: str = "") -> None:
-    """Every epoch's checkpoint on val and test, into `eval_[<tag>_]best-epochNNN/` (reused when
-    there already), with `extra` overrides for `src/eval.py` (a decoding option, say)."""
+    """Every epoch's checkpoint on val and test, into `eval_[<tag>_]best-epochNNN/` (reused when it
+    was made with the same config), with `extra` overrides for `src/eval.py` (a decoding option, say)."""
     args = eval_overrides(run)
     for epoch, row in epochs.items():
         ckpt = run / "checkpoints" / f"best-epoch{epoch:03d}.ckpt"
         out = run / f"eval_{tag + '_' if tag else ''}best-epoch{epoch:03d}"
-        if not (out / "test_metrics.json").exists():
-            subprocess.run([sys.executable, str(ROOT / "src" / "eval.py"), *args, f"ckpt_path={ckpt}", "splits=[val,test]",
-                            *extra, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
-        splits = json.loads((out / "test_metrics.json").read_text())["splits"]
+        splits = evaluated(out, [*args, f"ckpt_path={ckpt}", *extra], ["val", "test"])
         row.update({f"val_{k}": v for k, v in splits["val"].items()})
         row.update({f"test_{k}": v for k, v in splits["test"].items()})
 

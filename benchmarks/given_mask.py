@@ -10,31 +10,27 @@ the quickstart's rule tests):
 
 Each is evaluated on the test split by `src/eval.py` with the run's own experiment, once as is and
 once with `task.metrics.grasps_within_gt_mask=true` (the quality map multiplied by the object's
-mask before the peaks are taken). An evaluation folder already written is reused
-(`eval_best-epochNNN/` from `checkpoint_selection.py` counts for the ordinary one).
+mask before the peaks are taken). An evaluation folder already written is reused when it was made
+with the same config (`eval_best-epochNNN/` from `checkpoint_selection.py` counts for the ordinary
+one); one made with another (an older decoding, say) is evaluated again.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from checkpoint_selection import ROOT, eval_overrides, spread, write_result  # noqa: E402
+from checkpoint_selection import eval_overrides, evaluated, spread, write_result  # noqa: E402
 
 MODES = {"as decoded": [], "given the object's mask": ["task.metrics.grasps_within_gt_mask=true"]}
 
 
 def test_split(ckpt: Path, extra: list[str], out: Path) -> dict:
-    """The checkpoint's test-split metrics, evaluated into `out` unless it holds them already."""
-    if not (out / "test_metrics.json").exists():
-        run = ckpt.parent.parent
-        subprocess.run([sys.executable, str(ROOT / "src" / "eval.py"), *eval_overrides(run), f"ckpt_path={ckpt}",
-                        "splits=[test]", *extra, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True)
-    return json.loads((out / "test_metrics.json").read_text())["splits"]["test"]
+    """The checkpoint's test-split metrics, evaluated into `out` unless it holds them, made with
+    the same config (`checkpoint_selection.evaluated`)."""
+    return evaluated(out, [*eval_overrides(ckpt.parent.parent), f"ckpt_path={ckpt}", *extra], ["test"])["test"]
 
 
 def main() -> None:
