@@ -294,7 +294,8 @@ def test_rgs_trains_evaluates_and_saves_pictures(synthetic_ocid_root, tmp_path, 
     assert saved["splits"]["test"]["J@Any"] == pytest.approx(results["test"]["J@Any"])
     # predict ranks grasps as the run evaluated them, from the checkpoint and from its artifact
     recorded = {"grasps_on_predicted_mask": on_mask}
-    assert load_model(ckpt).recorded_decoding == recorded and Predictor(load_model(ckpt)).grasps_on_predicted_mask == on_mask
+    loaded = load_model(ckpt)
+    assert loaded.recorded_decoding == recorded and Predictor(loaded).grasps_on_predicted_mask == on_mask
     artifact = export_checkpoint(ckpt, tmp_path / "artifact")
     assert json.loads((artifact / CONFIG_NAME).read_text())["decoding"] == recorded
     assert ("times the predicted mask" in (artifact / "README.md").read_text()) == on_mask
