@@ -6,11 +6,13 @@ For runs trained with every epoch's checkpoint kept (`callbacks.checkpoint.save_
         --tag sel --extra "callbacks.checkpoint.save_top_k=-1"
     python benchmarks/checkpoint_selection.py logs/sel/etrga_depth@sel_seed* \
         --out benchmarks/results/etrga_checkpoint_selection.json
+    python benchmarks/checkpoint_selection.py --rescore <that json> --out <that json>  # rules changed
 
 each `best-epoch*.ckpt` is evaluated (`src/eval.py`, the run's own experiment) on all of the val
 split and on the test split, and set beside the per-epoch validation the run logged
 (`csv/metrics.csv`, on the slice `trainer.limit_val_batches` gave it). The rules compared pick the
-first of tied epochs, as Lightning's checkpoint callback keeps. The size of the validation slice
+first of tied epochs, as Lightning's checkpoint callback keeps, except the one that breaks ties by
+val mIoU, as the ETRG-A task's callback does since 2026-12-24 (`task.monitor_tie_break`). The size of the validation slice
 does not change what trains (two short runs with 1 and 3 validation batches ended with identical
 weights), so one training run serves every rule.
 """
@@ -31,12 +33,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import cpu_flags, cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-RULES = {  # name: (per-epoch key, max or min)
-    "logged slice, val J@1": ("logged_val_J@1", "max"),
-    "logged slice, val loss": ("logged_val_loss", "min"),
-    "all of val, J@1": ("val_J@1", "max"),
-    "last epoch": ("epoch", "max"),
-    "test J@1 (oracle)": ("test_J@1", "max"),
+RULES = {  # name: (per-epoch key, max or min, the key that breaks its ties (higher wins) or None: the first)
+    "logged slice, val J@1": ("logged_val_J@1", "max", None),
+    "logged slice, val loss": ("logged_val_loss", "min", None),
+    "all of val, J@1": ("val_J@1", "max", None),
+    "all of val, J@1, ties by val mIoU": ("val_J@1", "max", "val_mIoU"),  # the task's rule since 2026-12-24
+    "last epoch": ("epoch", "max", None),
+    "test J@1 (oracle)": ("test_J@1", "max", None),
 }
 
 
@@ -99,22 +102,54 @@ def write_result(path: Path, **payload) -> None:
     print("wrote", path)
 
 
-def pick(epochs: dict[int, dict], key: str, mode: str) -> int:
+def pick(epochs: dict[int, dict], key: str, mode: str, tie_key: str | None = None) -> int:
+    """The epoch a rule tests: the best `key`, the first of equal ones unless `tie_key` (higher wins)
+    breaks the tie, as the checkpoint callback does."""
     best = None
     for e in sorted(epochs):
-        better = best is None or (epochs[e][key] > epochs[best][key] if mode == "max" else epochs[e][key] < epochs[best][key])
+        new, old = epochs[e][key], best is not None and epochs[best][key]
+        better = best is None or (new > old if mode == "max" else new < old)
+        better = better or (tie_key is not None and new == old and epochs[e][tie_key] > epochs[best][tie_key])
         best = e if better else best
     return best
 
 
+def score_rules(per_run: dict[str, dict[int, dict]]) -> dict:
+    """Each rule's picked epoch per run and that epoch's test J@1 (percent), with mean and spread."""
+    rules = {}
+    for name, (key, mode, tie_key) in RULES.items():
+        picks = {run: pick(epochs, key, mode, tie_key) for run, epochs in per_run.items()}
+        j1 = [per_run[run][e]["test_J@1"] * 100 for run, e in picks.items()]
+        stats = spread(j1)
+        rules[name] = {"epochs": picks, "test_J@1": j1, "mean": stats["mean"], "sd": stats["sd"]}
+        print(f"{name:36s} epochs {list(picks.values())} test J@1 {[round(x, 1) for x in j1]} "
+              f"mean {stats['mean']:.1f} ± {stats['sd']:.1f}")
+    return rules
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("runs", nargs="*", type=Path)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--extra", default="", help="overrides for src/eval.py, space-separated (e.g. "
                     "task.metrics.grasps_on_predicted_mask=true); the logged-slice rules stay the run's own")
     ap.add_argument("--tag", default="", help="names the evaluation folders of --extra: eval_<tag>_best-epochNNN/")
+    ap.add_argument("--rescore", type=Path, help="a results JSON this script wrote: apply today's rules to its "
+                    "per-epoch figures (nothing is evaluated; the machine that measured them is kept)")
     a = ap.parse_args()
+    if a.rescore:
+        if a.runs or a.extra:
+            ap.error("--rescore reads its figures from the JSON: no runs, no --extra")
+        old = json.loads(a.rescore.read_text())
+        per_run = {run: {int(e): row for e, row in epochs.items()} for run, epochs in old["per_epoch"].items()}
+        rules = score_rules(per_run)
+        if a.out:
+            a.out.write_text(json.dumps({"command": old["command"], "rescored_by": " ".join(sys.argv),
+                                         "machine": old["machine"], "rules": rules, "per_epoch": per_run}, indent=1))
+            print("wrote", a.out)
+        return
+    if not a.runs:
+        ap.error("give the run folders (or --rescore <json>)")
     if a.extra and not a.tag:
         ap.error("--extra needs a --tag, so its evaluations do not mix with the plain ones")
     per_run = {}
@@ -122,14 +157,7 @@ def main() -> None:
         epochs = logged_validation(run)
         evaluate_epochs(run, epochs, a.extra.split(), a.tag)
         per_run[run.name] = epochs
-    rules = {}
-    for name, (key, mode) in RULES.items():
-        picks = {run: pick(epochs, key, mode) for run, epochs in per_run.items()}
-        j1 = [per_run[run][e]["test_J@1"] * 100 for run, e in picks.items()]
-        stats = spread(j1)
-        rules[name] = {"epochs": picks, "test_J@1": j1, "mean": stats["mean"], "sd": stats["sd"]}
-        print(f"{name:24s} epochs {list(picks.values())} test J@1 {[round(x, 1) for x in j1]} "
-              f"mean {stats['mean']:.1f} ± {stats['sd']:.1f}")
+    rules = score_rules(per_run)
     if a.out:
         write_result(a.out, rules=rules, per_epoch=per_run)
 

@@ -333,6 +333,20 @@ def test_predictor_ranks_grasps_by_the_predicted_mask_when_asked(etrg, monkeypat
     assert Predictor(etrg).grasps_on_predicted_mask and not Predictor(etrg, grasps_on_predicted_mask=False).grasps_on_predicted_mask
 
 
+def test_a_model_saved_straight_after_training_records_its_decoding(tmp_path):
+    """`module.model.save_pretrained()` in Python, with no checkpoint in between, records the
+    decoding the run evaluated with, as exporting its checkpoint does."""
+    from groundgrasp.training.module import GroundingTask
+
+    config = create_model("rgs", "tiny", depth_weights=None, **TINY).config
+    for on_mask in (True, False):
+        module = GroundingTask(model=config, metrics={"grasps_on_predicted_mask": on_mask})
+        module.model.save_pretrained(tmp_path / str(on_mask))
+        saved = json.loads((tmp_path / str(on_mask) / CONFIG_NAME).read_text())
+        assert saved["decoding"] == {"grasps_on_predicted_mask": on_mask}
+        assert from_pretrained(tmp_path / str(on_mask)).recorded_decoding == {"grasps_on_predicted_mask": on_mask}
+
+
 def test_predict_command_writes_overlay_and_json(etrg, tmp_path):
     folder = etrg.save_pretrained(tmp_path / "etrg")
     rng = np.random.default_rng(0)

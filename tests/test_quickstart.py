@@ -27,6 +27,9 @@ def test_quickstart_is_step_bounded_and_reproducible(experiment, synthetic_root,
     assert experiment != "quickstart" or cfg.trainer.precision == "32-true"
     # ETRG-A tests the checkpoint of best validation J@1, as the release keeps its best_jindex_model
     assert experiment != "quickstart_rgs" or (cfg.task.monitor, cfg.task.monitor_mode) == ("val/J@1", "max")
+    # ... the better val mask winning a tie (J@1 counts sentences, so epochs tie), in the callback it builds
+    assert experiment != "quickstart_rgs" or (cfg.callbacks.checkpoint.tie_break, cfg.callbacks.checkpoint.tie_break_mode) == ("val/mIoU", "max")
+    assert experiment != "quickstart" or cfg.callbacks.checkpoint.tie_break is None
     # ... validated on all of val every epoch: a 128-sentence J@1 is too noisy to pick by
     assert experiment != "quickstart_rgs" or compose([f"experiment={experiment}"]).trainer.limit_val_batches == 1.0
     # ... and its grasps decoded on the object it grounds (the runs below take that path end to end)

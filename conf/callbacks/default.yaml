@@ -5,6 +5,8 @@ checkpoint:
   auto_insert_metric_name: false
   monitor: ${task.monitor}
   mode: ${task.monitor_mode}
+  tie_break: ${oc.select:task.monitor_tie_break,null}          # equal monitor scores: the better of this wins
+  tie_break_mode: ${oc.select:task.monitor_tie_break_mode,max}
   save_last: true
   save_top_k: 1
 lr_monitor:

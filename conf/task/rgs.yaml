@@ -47,5 +47,9 @@ task:
                                    # says (a diagnostic: the grasp head's J@1 when grounding is given)
   monitor: val/J@1
   monitor_mode: max
+  # val J@1 counts sentences, so epochs tie (two of three quickstart runs at their best): the better mask
+  # wins a tie (the release keeps the first of tied epochs; a higher J@1 always wins)
+  monitor_tie_break: val/mIoU
+  monitor_tie_break_mode: max
   visualise:
     samples: 4

@@ -1,6 +1,9 @@
-"""The run's checkpoints: the best one by the task's monitor, and `last.ckpt` after every epoch."""
+"""The run's checkpoints: the best one by the task's monitor (ties broken by a second metric), and
+`last.ckpt` after every epoch."""
 
 from __future__ import annotations
+
+from typing import Any
 
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 
@@ -22,7 +25,8 @@ class ValidateLastStep(Callback):
 
 
 class BestAndLastCheckpoint(ModelCheckpoint):
-    """ModelCheckpoint whose `last.ckpt` is the latest epoch's, whatever the monitor says.
+    """ModelCheckpoint whose `last.ckpt` is the latest epoch's, whatever the monitor says, and whose
+    ties on the monitor are broken by a second metric (`tie_break`, better by `tie_break_mode`).
 
     Lightning 2.6 writes `last.ckpt` only at a step where it also saved a top-k checkpoint, so with
     `save_top_k=1` "last" was a copy of the best: a 16-epoch run whose validation loss was lowest
@@ -30,7 +34,74 @@ class BestAndLastCheckpoint(ModelCheckpoint):
     same final numbers, since data order and random states come from the checkpoint, but half the
     run repeated). This saves `last.ckpt` after each validation (or training epoch, when that is
     when checkpoints are saved) that did not already write it.
+
+    Ties: Lightning keeps the first of epochs with equal scores. A count over a small validation set
+    ties often (ETRG-A's val J@1 moves in steps of 1/261 on the synthetic OCID-VLG: two of three
+    quickstart runs tied at their best, and the first of the tie had the worse mask, val mIoU 24.5
+    against 34.4). With `tie_break="val/mIoU"` an epoch that equals the best score replaces it when
+    its mask is better; it never outranks a higher score. Each kept checkpoint's tie-break value is
+    part of the callback's state, so a resumed run decides as the uninterrupted one would.
     """
+
+    def __init__(self, *args: Any, tie_break: str | None = None, tie_break_mode: str = "max", **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if tie_break_mode not in ("max", "min"):
+            raise ValueError(f"tie_break_mode={tie_break_mode!r}: expected 'max' or 'min'")
+        if tie_break is not None and self.monitor is None:
+            raise ValueError(f"tie_break={tie_break!r} needs a monitor: it breaks the monitor's ties")
+        self.tie_break, self.tie_break_mode = tie_break, tie_break_mode
+        self.tie_values: dict[str, float] = {}  # kept checkpoint path -> its tie-break metric
+        self._incoming: tuple[float | None] | None = None  # (tie value,) while a top-k checkpoint is being saved
+
+    def _tie_better(self, new: float | None, old: float | None) -> bool:
+        if new is None or old is None:  # a checkpoint kept before tie values were recorded: Lightning's rule
+            return False
+        return new > old if self.tie_break_mode == "max" else new < old
+
+    def _tie_value(self, metrics: dict) -> float | None:
+        value = metrics.get(self.tie_break) if self.tie_break else None
+        return None if value is None else float(value)
+
+    def check_monitor_top_k(self, trainer, current=None) -> bool:
+        if super().check_monitor_top_k(trainer, current):
+            return True
+        if self.tie_break is None or current is None or not self.best_k_models:
+            return False
+        kth = self.kth_best_model_path
+        tied = float(current) == float(self.best_k_models[kth])
+        better = tied and self._tie_better(self._tie_value(trainer.callback_metrics), self.tie_values.get(kth))
+        return trainer.strategy.reduce_boolean_decision(better)
+
+    def _update_best_and_save(self, current, trainer, monitor_candidates) -> None:
+        self._incoming = (self._tie_value(monitor_candidates),)
+        try:
+            super()._update_best_and_save(current, trainer, monitor_candidates)
+        finally:
+            self._incoming = None
+
+    def _save_checkpoint(self, trainer, filepath: str) -> None:
+        # Called by _update_best_and_save with the new top-k path already in best_k_models, just before
+        # writing: record its tie value and re-pick the best among equal scores, so the file holds them.
+        if self.tie_break is not None and self._incoming is not None and filepath in self.best_k_models:
+            self.tie_values = {p: v for p, v in self.tie_values.items() if p in self.best_k_models and p != filepath}
+            if self._incoming[0] is not None:
+                self.tie_values[filepath] = self._incoming[0]
+            self._pick_best_among_ties()
+        super()._save_checkpoint(trainer, filepath)
+
+    def _pick_best_among_ties(self) -> None:
+        top = float(self.best_model_score)
+        for path, score in self.best_k_models.items():  # in the order kept: the first wins a full tie
+            if float(score) == top and self._tie_better(self.tie_values.get(path), self.tie_values.get(self.best_model_path)):
+                self.best_model_path = path
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "tie_break": self.tie_break, "tie_values": dict(self.tie_values)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        super().load_state_dict(state_dict)
+        if state_dict.get("dirpath", self.dirpath) == self.dirpath and state_dict.get("tie_break") == self.tie_break:
+            self.tie_values = dict(state_dict.get("tie_values", {}))
 
     def on_validation_end(self, trainer, pl_module) -> None:
         super().on_validation_end(trainer, pl_module)

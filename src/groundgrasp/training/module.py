@@ -83,6 +83,10 @@ class GroundingTask(L.LightningModule):
         self.scheduler_cfg = scheduler or {"name": "constant"}
         metrics = metrics or {}
         self.metrics_cfg = metrics
+        from ..hub.artifact import decoding_record
+
+        # how this run decodes grasps: save_pretrained straight after training records it, as export does
+        self.model.recorded_decoding = decoding_record(self.model.task, metrics)
         self.decode_cfg = {"threshold": 0.4, "min_distance": 2, "grasp_height": 20.0, **(metrics.get("decode") or {})}
         self.val_metrics = self._make_metrics(metrics)
         # one metric set per test dataloader (split), made when the split is first seen
