@@ -107,10 +107,13 @@ def pick(epochs: dict[int, dict], key: str, mode: str, tie_key: str | None = Non
     breaks the tie, as the checkpoint callback does."""
     best = None
     for e in sorted(epochs):
-        new, old = epochs[e][key], best is not None and epochs[best][key]
-        better = best is None or (new > old if mode == "max" else new < old)
-        better = better or (tie_key is not None and new == old and epochs[e][tie_key] > epochs[best][tie_key])
-        best = e if better else best
+        if best is None:
+            best = e
+            continue
+        new, old = epochs[e][key], epochs[best][key]
+        tie_won = tie_key is not None and new == old and epochs[e][tie_key] > epochs[best][tie_key]
+        if (new > old if mode == "max" else new < old) or tie_won:
+            best = e
     return best
 
 

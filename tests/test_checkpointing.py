@@ -73,7 +73,8 @@ def test_ties_on_the_monitor_go_to_the_better_tie_break_metric(tmp_path):
     assert _epoch(broken.best_model_path) == 2  # tied with epoch 1, a better mask; epoch 4's worse mask loses
     assert sorted(p.name for p in (tmp_path / "broken").iterdir()) == ["best-epoch002.ckpt", "last.ckpt"]
     assert broken.tie_values == {broken.best_model_path: pytest.approx(0.7)}
-    assert torch.load(broken.best_model_path, weights_only=False)["callbacks"]  # the file holds the tie values
+    (state,) = torch.load(broken.best_model_path, weights_only=False)["callbacks"].values()
+    assert state["tie_values"] == {broken.best_model_path: pytest.approx(0.7)}  # the file holds its own tie value
     every = _fit(tmp_path / "every", 5, save_top_k=-1, tie_break="val/mIoU")  # every epoch kept, the same one best
     assert _epoch(every.best_model_path) == 2 and len(every.best_k_models) == 5
     lower = _fit(tmp_path / "lower", 5, save_top_k=1, tie_break="val/mIoU", tie_break_mode="min")

@@ -51,7 +51,6 @@ class BestAndLastCheckpoint(ModelCheckpoint):
             raise ValueError(f"tie_break={tie_break!r} needs a monitor: it breaks the monitor's ties")
         self.tie_break, self.tie_break_mode = tie_break, tie_break_mode
         self.tie_values: dict[str, float] = {}  # kept checkpoint path -> its tie-break metric
-        self._incoming: tuple[float | None] | None = None  # (tie value,) while a top-k checkpoint is being saved
 
     def _tie_better(self, new: float | None, old: float | None) -> bool:
         if new is None or old is None:  # a checkpoint kept before tie values were recorded: Lightning's rule
@@ -72,20 +71,14 @@ class BestAndLastCheckpoint(ModelCheckpoint):
         better = tied and self._tie_better(self._tie_value(trainer.callback_metrics), self.tie_values.get(kth))
         return trainer.strategy.reduce_boolean_decision(better)
 
-    def _update_best_and_save(self, current, trainer, monitor_candidates) -> None:
-        self._incoming = (self._tie_value(monitor_candidates),)
-        try:
-            super()._update_best_and_save(current, trainer, monitor_candidates)
-        finally:
-            self._incoming = None
-
     def _save_checkpoint(self, trainer, filepath: str) -> None:
-        # Called by _update_best_and_save with the new top-k path already in best_k_models, just before
-        # writing: record its tie value and re-pick the best among equal scores, so the file holds them.
-        if self.tie_break is not None and self._incoming is not None and filepath in self.best_k_models:
+        # A top-k save (its path already in best_k_models; last.ckpt never is): record the epoch's tie
+        # value and re-pick the best among equal scores before writing, so the file holds them.
+        if self.tie_break is not None and filepath in self.best_k_models:
             self.tie_values = {p: v for p, v in self.tie_values.items() if p in self.best_k_models and p != filepath}
-            if self._incoming[0] is not None:
-                self.tie_values[filepath] = self._incoming[0]
+            value = self._tie_value(trainer.callback_metrics)
+            if value is not None:
+                self.tie_values[filepath] = value
             self._pick_best_among_ties()
         super()._save_checkpoint(trainer, filepath)
 

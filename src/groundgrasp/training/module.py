@@ -19,6 +19,7 @@ from ..data.letterbox import (
 )
 from ..factory import model_from_config
 from ..grasp import decode_grasps, decode_grasps_letterboxed
+from ..hub.artifact import decoding_record
 from ..metrics import JacquardIndex, ReferringSegmentationMetrics
 from ..models.base import BACKBONE_PREFIX, FrameFeatures
 from .schedules import build_scheduler
@@ -83,8 +84,6 @@ class GroundingTask(L.LightningModule):
         self.scheduler_cfg = scheduler or {"name": "constant"}
         metrics = metrics or {}
         self.metrics_cfg = metrics
-        from ..hub.artifact import decoding_record
-
         # how this run decodes grasps: save_pretrained straight after training records it, as export does
         self.model.recorded_decoding = decoding_record(self.model.task, metrics)
         self.decode_cfg = {"threshold": 0.4, "min_distance": 2, "grasp_height": 20.0, **(metrics.get("decode") or {})}
