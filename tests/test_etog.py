@@ -65,3 +65,34 @@ def test_mask_pos_weight_weighs_the_object_pixels_and_is_recorded_only_when_set(
     assert torch.allclose(b["bce"] - a["bce"], 3.0 * pos, atol=1e-5) and torch.equal(a["dice"], b["dice"])
     with pytest.raises(ValueError, match="task.model.mask_pos_weight must be > 0"):
         ETOG(backbone, mask_pos_weight=0)
+
+
+def test_coord_features_give_the_fusion_absolute_position_and_survive_an_artifact(tmp_path):
+    """coord_features=true: the fusion's merge reads each cell's x, y, so on a scene that is the
+    same everywhere its output varies across the grid (without them only the borders differ);
+    the option is recorded only when set and an artifact rebuilds it."""
+    from groundgrasp import create_model, from_pretrained
+    from groundgrasp.models.etog import ETOG
+
+    backbone = {"name": "tiny", "weights": None, "image_size": 64, "context_length": 17}
+    torch.manual_seed(0)
+    plain, coords = ETOG(backbone, dim=32, decoder_ffn_dim=32).eval(), ETOG(backbone, dim=32, decoder_ffn_dim=32, coord_features=True).eval()
+    assert "coord_features" not in plain.config and coords.config["coord_features"] is True
+    assert coords.parameter_summary()["decoder"] - plain.parameter_summary()["decoder"] == 2 * 9 * 32  # two input channels of a 3x3 conv
+    levels = [torch.ones(1, lvl.channels, 16 // 2**i * 2, 16 // 2**i * 2) for i, lvl in enumerate(plain.backbone.output_shapes().levels)]
+    sentence = torch.ones(1, plain.backbone.output_shapes().sentence_dim)
+    with torch.no_grad():
+        inner = [m.fusion(levels, sentence)[0, :, 4:-4, 4:-4] for m in (plain, coords)]
+    assert inner[0].std(dim=(1, 2)).max() < 1e-5  # translation-equivariant away from the borders
+    assert inner[1].std(dim=(1, 2)).max() > 1e-3  # not with the coordinates
+
+    model = create_model("res", "tiny", image_size=64, dim=32, decoder_ffn_dim=32, coord_features=True)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.requires_grad:
+                p.add_(0.01 * torch.randn_like(p))
+    loaded = from_pretrained(model.save_pretrained(tmp_path / "coords"))
+    assert loaded.fusion.coord_features and loaded.config["coord_features"] is True
+    x, t = torch.randn(2, 3, 64, 64), torch.randint(1, 400, (2, 17))
+    with torch.no_grad():
+        assert torch.equal(model.eval()(x, t).logits, loaded.eval()(x, t).logits)

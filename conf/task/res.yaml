@@ -9,6 +9,7 @@ model:
   decoder_dropout: 0.1
   loss: bce_dice        # the release; "bce" is the paper's variant
   mask_pos_weight: 1.0  # the BCE's weight on the object's pixels (1: the release)
+  coord_features: false   # true: the fusion's merge conv also reads each cell's x, y (CRIS's CoordConv; not the release's)
 optimizer:
   name: adamw           # the paper says Adam
   lr: 5.0e-5

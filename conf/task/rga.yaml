@@ -30,6 +30,7 @@ task:
     label_radius: 0          # 0: only the executed pixel is supervised (VPG); > 0: a disc (ours)
     head_stride: 4           # the head scores rotated maps at 1/4 of the input resolution
     background_weight: 0.0   # > 0: untried (pixel, rotation) pairs count as weak failures (ours)
+    coord_features: false   # true: the fusion's merge conv also reads each cell's x, y (CRIS's CoordConv; not the release's)
   online:
     rounds: 10               # 10 x 2,000 = 20,000 episodes (the paper: more than 20,000 triplets)
     episodes_per_round: 2000

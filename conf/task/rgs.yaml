@@ -21,6 +21,7 @@ task:
     grasp_weight: 1.0        # grasp maps: smooth-L1, weight 1 each (the release)
     mask_pos_weight: 1.0     # BCE weight of the object's pixels (1: the release)
     grasp_pos_weight: 1.0    # grasp-map L1 weight on the graspable region, target quality > 0.05 (1: the release)
+    coord_features: false   # true: the fusion's merge conv also reads each cell's x, y (CRIS's CoordConv; not the release's)
   optimizer:
     name: adamw
     lr: 1.0e-4

@@ -83,13 +83,17 @@ class GroundingModel(nn.Module):
         return {k: v for k, v in self.state_dict().items() if not k.startswith(BACKBONE_PREFIX) or k in keep}
 
     # -- the decoder the heads share: pixel-sentence fusion, pixel-words decoder, projector -------
-    def _build_decoder(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float, num_maps: int | None) -> None:
+    def _build_decoder(self, dim: int, layers: int, heads: int, ffn_dim: int, dropout: float, num_maps: int | None,
+                       coord_features: bool = False) -> None:
         """Pixel-sentence fusion and pixel-words decoder (-> f_c), plus the dynamic-kernel
-        projector to `num_maps` maps (None: a head of its own reads f_c, as ETRG-B's)."""
+        projector to `num_maps` maps (None: a head of its own reads f_c, as ETRG-B's).
+        `coord_features`: the fusion's merge also reads each cell's coordinates (not the release's)."""
         self.config.update(dim=dim, decoder_layers=layers, decoder_heads=heads, decoder_ffn_dim=ffn_dim,
                            decoder_dropout=dropout)
+        if coord_features:  # recorded only when set: the release's configs (and artifacts) stay as they were
+            self.config.update(coord_features=True)
         shapes = self.backbone.output_shapes()
-        self.fusion = PixelSentenceFusion(shapes, dim)
+        self.fusion = PixelSentenceFusion(shapes, dim, coord_features=coord_features)
         self.decoder = PixelWordsDecoder(shapes.word_dim, dim, layers, heads, ffn_dim, dropout)
         if num_maps is not None:
             self.projector = DynamicKernelProjector(shapes.sentence_dim, dim, num_maps=num_maps)

@@ -32,13 +32,15 @@ class ETOG(GroundingModel):
         decoder_dropout: float = 0.1,
         loss: str = "bce_dice",
         mask_pos_weight: float = 1.0,
+        coord_features: bool = False,
     ):
         super().__init__(backbone)
         if loss not in ("bce_dice", "bce"):
             raise ValueError(f"model.loss must be 'bce_dice' (the release) or 'bce' (the paper), got {loss!r}")
         if not mask_pos_weight > 0:
             raise ValueError(f"task.model.mask_pos_weight must be > 0 (1 = the release's unweighted BCE), got {mask_pos_weight}")
-        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=1)
+        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=1,
+                            coord_features=coord_features)
         self.config.update(loss=loss)
         if mask_pos_weight != 1.0:  # recorded only when set: the release's configs (and artifacts) stay as they were
             self.config.update(mask_pos_weight=float(mask_pos_weight))

@@ -138,6 +138,7 @@ class ETRGA(GroundingModel):
         grasp_weight: float = 1.0,
         mask_pos_weight: float = 1.0,
         grasp_pos_weight: float = 1.0,
+        coord_features: bool = False,
     ):
         for name, value in (("mask_pos_weight", mask_pos_weight), ("grasp_pos_weight", grasp_pos_weight)):
             if not value > 0:
@@ -150,7 +151,8 @@ class ETRGA(GroundingModel):
         self.dice_weight, self.grasp_weight = dice_weight, grasp_weight
         self.mask_pos_weight, self.grasp_pos_weight = float(mask_pos_weight), float(grasp_pos_weight)
         self.depth_encoder = DepthEncoder(self.backbone.adapter.dim, depth_weights, depth_width) if depth else None
-        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=len(PROJECTOR_MAPS))
+        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=len(PROJECTOR_MAPS),
+                            coord_features=coord_features)
 
     def forward(self, image: torch.Tensor, tokens: torch.Tensor, depth: torch.Tensor | None = None,
                 frame: FrameFeatures | None = None) -> GraspSynthesisOutput:

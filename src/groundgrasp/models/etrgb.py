@@ -229,6 +229,7 @@ class ETRGB(GroundingModel):
         label_radius: int = 0,
         head_stride: int = 4,
         background_weight: float = 0.0,
+        coord_features: bool = False,
     ):
         # plain lists (a Hydra ListConfig or a tuple may come in): the config must be JSON
         head_channels = [int(c) for c in head_channels]
@@ -272,7 +273,8 @@ class ETRGB(GroundingModel):
             DepthEncoder(self.backbone.adapter.dim, depth_weights, depth_width) if depth else None
         )
         # The shared decoder without the dynamic-kernel projector: ETRG-B scores from f_c itself.
-        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=None)
+        self._build_decoder(dim, decoder_layers, decoder_heads, decoder_ffn_dim, decoder_dropout, num_maps=None,
+                            coord_features=coord_features)
         shapes = self.backbone.output_shapes()
         self.fs_proj = nn.Linear(shapes.sentence_dim, dim)
         # no bias, so that it commutes with the rotation (zero padding stays zero)

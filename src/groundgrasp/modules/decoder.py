@@ -28,16 +28,32 @@ def _to_grid(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
-class PixelSentenceFusion(nn.Module):
-    """FPN over the three visual levels, each level gated by a projection of the sentence feature."""
+def coordinate_channels(like: torch.Tensor) -> torch.Tensor:
+    """(B, 2, H, W) x and y of each cell of `like`'s grid, in [-1, 1] (left / top = -1)."""
+    b, _, h, w = like.shape
+    ys = torch.linspace(-1.0, 1.0, h, device=like.device, dtype=like.dtype)
+    xs = torch.linspace(-1.0, 1.0, w, device=like.device, dtype=like.dtype)
+    grid = torch.stack([xs[None, :].expand(h, w), ys[:, None].expand(h, w)])
+    return grid[None].expand(b, -1, -1, -1)
 
-    def __init__(self, shapes: BackboneShapes, dim: int = 512):
+
+class PixelSentenceFusion(nn.Module):
+    """FPN over the three visual levels, each level gated by a projection of the sentence feature.
+
+    `coord_features`: the merge convolution also reads each cell's x and y (CRIS's CoordConv; the
+    release's merge, named `coordconv`, reads none). Convolutions and the sentence gates are the
+    same at every position, and the decoder's sine positions steer only where attention looks, so
+    without them the features reach the translation-equivariant heads carrying no absolute place
+    for words like "on the left" to pick."""
+
+    def __init__(self, shapes: BackboneShapes, dim: int = 512, coord_features: bool = False):
         super().__init__()
+        self.coord_features = bool(coord_features)
         c2, c3, c4 = (lvl.channels for lvl in shapes.levels)
         self.lateral = nn.ModuleList([conv_bn_relu(c4, dim), conv_bn_relu(c3, dim), conv_bn_relu(c2, dim)])
         self.sentence_proj = nn.ModuleList(nn.Linear(shapes.sentence_dim, dim) for _ in range(3))
         self.smooth = nn.ModuleList(conv_bn_relu(dim, dim, 3, 1) for _ in range(3))
-        self.merge = conv_bn_relu(3 * dim, dim, 3, 1)
+        self.merge = conv_bn_relu(3 * dim + (2 if self.coord_features else 0), dim, 3, 1)
 
     def forward(self, levels: list[torch.Tensor], sentence: torch.Tensor) -> torch.Tensor:
         x2, x3, x4 = levels
@@ -49,7 +65,8 @@ class PixelSentenceFusion(nn.Module):
         f4 = _to_grid(self.smooth[0](p4), grid)
         f3 = self.smooth[1](p3)
         f2 = _to_grid(self.smooth[2](p2), grid)
-        return self.merge(torch.cat([f4, f3, f2], dim=1))
+        parts = [f4, f3, f2, coordinate_channels(f3)] if self.coord_features else [f4, f3, f2]
+        return self.merge(torch.cat(parts, dim=1))
 
 
 def sine_positions_1d(dim: int, length: int) -> torch.Tensor:
